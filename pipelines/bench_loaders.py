@@ -65,30 +65,26 @@ def floor(out: Path, n: int) -> float:
 
 
 def ours(out: Path, n: int, resolution: int, batch: int, workers: int, augment: str = "loader",
-         finish: bool = False, device: str = "cpu") -> float:
-    """dpr's loader; `finish` also runs the device half (PhotometricAugment, or DeviceViews for
-    augment="device-decode") on `device`, synchronised."""
+         finish: bool = False, device: str = "cpu", normalize: bool = True) -> float:
+    """dpr's loader; `finish` also runs the device half (FinishViews: normalising uint8 views, PhotometricAugment,
+    or DeviceViews for augment="device-decode") on `device`, synchronised."""
     import cv2
     import torch
 
-    from dpr_data.loaders import pretrain_loader
-    from dpr_data.loaders.augment import PhotometricAugment
-    from dpr_data.loaders.device import DeviceViews
+    from dpr_data.loaders import FinishViews, pretrain_loader
 
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
-    L = pretrain_loader(out, "train", batch_size=batch, resolution=resolution, num_workers=workers, augment=augment)
-    aug = PhotometricAugment()
-    views = DeviceViews(resolution)
+    L = pretrain_loader(out, "train", batch_size=batch, resolution=resolution, num_workers=workers, augment=augment,
+                        normalize=normalize)
+    views = FinishViews()
     t, k = time.perf_counter(), 0
     for b in L:
-        if finish and augment == "device-decode":
-            views(b, device)
-        elif finish:
-            aug({k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in b.items()})
+        k += len(b["key"])
+        if finish:
+            views(b, device, resolution)
         if finish and device.startswith("cuda"):
             torch.cuda.synchronize()
-        k += len(b["key"])
         if k >= n:
             break
     return k / (time.perf_counter() - t)
@@ -138,27 +134,31 @@ def main() -> None:
     out = make_shards(a.work, a.frames)
     n = (2 * a.frames - 20) // a.batch_size * a.batch_size
     ours(out, a.batch_size, a.resolution, a.batch_size, 0)  # warm the page cache and imports
-    rows = [
-        ("decode floor (JPEG + depth PNG only)", floor(out, n)),
-        ("dpr pretrain_loader, 1 process", ours(out, n, a.resolution, a.batch_size, 0)),
-        ("naive: webdataset .decode + torchvision transforms", naive(out, n, a.resolution, a.batch_size)),
-        ("dpr pretrain_loader augment=device: CPU loader part", ours(out, n, a.resolution, a.batch_size, 0, "device")),
-        (f"  + PhotometricAugment on {a.device}", ours(out, n, a.resolution, a.batch_size, 0, "device", True, a.device)),
-        ("dpr pretrain_loader augment=device-decode: CPU loader part",
-         ours(out, n, a.resolution, a.batch_size, 0, "device-decode")),
-        (f"  + DeviceViews (decode, crops, pooling, photometric) on {a.device}",
-         ours(out, n, a.resolution, a.batch_size, 0, "device-decode", True, a.device)),
-        ("dpr pretrain_loader, 2 workers", ours(out, n, a.resolution, a.batch_size, 2)),
-        ("dpr pretrain_loader augment=device, 2 workers", ours(out, n, a.resolution, a.batch_size, 2, "device")),
-    ]
-    base = rows[1][1]
-    print(f"{n} samples of 320x240, two {a.resolution}px views each, batch {a.batch_size}")
-    print(f"{'pipeline':<55}{'samples/s':>11}{'dpr / this':>12}")
-    for name, sps in rows:
-        print(f"{name:<55}{sps:>11.1f}{base / sps:>11.2f}x")
-    print(f"dpr at {100 * base / rows[0][1]:.0f}% of the decode floor ({100 * rows[3][1] / rows[0][1]:.0f}% with "
-          f"augment=device, {100 * rows[5][1] / rows[0][1]:.0f}% with augment=device-decode, whose device halves then "
-          f"run batched on the GPU); {base / rows[2][1]:.2f}x the naive pipeline")
+    r, b = a.resolution, a.batch_size
+    rows = {
+        "floor": ("decode floor (JPEG + depth PNG only)", floor(out, n)),
+        "dpr": ("dpr pretrain_loader, 1 process", ours(out, n, r, b, 0)),
+        "u8": ("dpr pretrain_loader normalize=False (uint8 views)", ours(out, n, r, b, 0, normalize=False)),
+        "u8+": (f"  + normalising on {a.device}", ours(out, n, r, b, 0, "loader", True, a.device, False)),
+        "naive": ("naive: webdataset .decode + torchvision transforms", naive(out, n, r, b)),
+        "dev": ("dpr pretrain_loader augment=device: CPU loader part", ours(out, n, r, b, 0, "device")),
+        "dev+": (f"  + PhotometricAugment on {a.device}", ours(out, n, r, b, 0, "device", True, a.device)),
+        "dd": ("dpr pretrain_loader augment=device-decode: CPU loader part", ours(out, n, r, b, 0, "device-decode")),
+        "dd+": (f"  + DeviceViews (decode, crops, pooling, photometric) on {a.device}",
+                ours(out, n, r, b, 0, "device-decode", True, a.device)),
+        "w2": ("dpr pretrain_loader, 2 workers", ours(out, n, r, b, 2)),
+        "w2u8": ("dpr pretrain_loader normalize=False, 2 workers", ours(out, n, r, b, 2, normalize=False)),
+        "w2dev": ("dpr pretrain_loader augment=device, 2 workers", ours(out, n, r, b, 2, "device")),
+    }
+    base = rows["dpr"][1]
+    print(f"{n} samples of 320x240, two {r}px views each, batch {b}")
+    print(f"{'pipeline':<62}{'samples/s':>11}{'dpr / this':>12}")
+    for name, sps in rows.values():
+        print(f"{name:<62}{sps:>11.1f}{base / sps:>11.2f}x")
+    pct = {k: f"{100 * v[1] / rows['floor'][1]:.0f}%" for k, v in rows.items()}
+    print(f"of the decode floor: dpr {pct['dpr']}, uint8 views {pct['u8']}, augment=device {pct['dev']}, "
+          f"augment=device-decode {pct['dd']} (their device halves then run batched on the GPU); "
+          f"{base / rows['naive'][1]:.2f}x the naive pipeline")
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
     pretrain_loader(path, split, batch_size=..., resolution=..., seed=..., num_workers=...)   two-view ScanNet batches
     bc_loader(path, split, batch_size=..., seed=..., num_workers=..., normalize=True)           BC batches
+    FinishViews()(batch, device, resolution)   the device half of any pretrain_loader augment mode
 Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware, resumable (state_dict).
     OnlineObservations(path)   a demos dataset's simulator, observed through the same transform (evaluation)
 """
@@ -9,8 +10,9 @@ Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware,
 from ..errors import DprDataError as DataError  # what a bad path or manifest raises, for callers to report
 from .bc import bc_loader
 from .decode import DecodeError, decode_member
+from .device import FinishViews
 from .online import OnlineObservations
 from .pretrain import pretrain_loader
 from .stream import ShardLoader
 
-__all__ = ["bc_loader", "OnlineObservations", "pretrain_loader", "ShardLoader", "decode_member", "DecodeError", "DataError"]
+__all__ = ["bc_loader", "FinishViews", "OnlineObservations", "pretrain_loader", "ShardLoader", "decode_member", "DecodeError", "DataError"]

@@ -71,6 +71,13 @@ def photometric(views: torch.Tensor, aug: torch.Tensor) -> torch.Tensor:
     if (blur > 0.5).any():
         x = torch.where(col(blur) > 0.5, _blur(x, sigma.clamp_min(1e-3), blur_kernel_size(x.shape[-1])), x)
     x = torch.where((col(sol) > 0.5) & (x >= 0.5), 1.0 - x, x)
+    return imagenet_normalize(x)
+
+
+def imagenet_normalize(x: torch.Tensor) -> torch.Tensor:
+    """(B, 3, H, W): uint8 0..255, or float in [0, 1] -> float32, ImageNet-normalised."""
+    if x.dtype == torch.uint8:
+        x = x.float() / 255.0
     mean = torch.as_tensor(MEAN, device=x.device).view(1, 3, 1, 1)
     std = torch.as_tensor(STD, device=x.device).view(1, 3, 1, 1)
     return (x - mean) / std

@@ -6,6 +6,9 @@ pooling and the photometric augmentations, batched on the training device.
     for batch in loader:
         batch = views(batch, "cuda")      # view1/view2 (B, 3, R, R) float32, depth1/2, depth_valid1/2, coords1/2
 
+FinishViews does the same for a batch of any augment mode (and of normalize=False), so a trainer can switch
+modes with one flag.
+
 On CUDA torchvision.io.decode_jpeg runs nvjpeg on the whole batch; on the CPU it is libjpeg-turbo (the same
 library the CPU loader uses through OpenCV). Crops are resampled with roi_align (bilinear, adaptive sampling:
 an area average when shrinking, like the CPU path's INTER_AREA); depth is pooled exactly as pool_depth does
@@ -20,7 +23,7 @@ import torch
 from torchvision.io import ImageReadMode, decode_jpeg
 from torchvision.ops import roi_align
 
-from .augment import photometric
+from .augment import PhotometricAugment, imagenet_normalize, photometric
 from .decode import DecodeError
 from .pretrain import ENCODER_STRIDE
 
@@ -116,4 +119,35 @@ class DeviceViews(torch.nn.Module):
             batch[f"view{i}"] = photometric(views, batch.pop(f"aug{i}").to(device))
             batch[f"depth{i}"], batch[f"depth_valid{i}"] = pool_depth_boxes(depth, boxes, flip, f)
             batch[f"coords{i}"] = batch[f"coords{i}"].to(device)
+        return batch
+
+
+class FinishViews(torch.nn.Module):
+    """The device half of every pretrain_loader mode: a batch as the loader yields it -> the module doc's batch
+    (view1/view2 float32 ImageNet-normalised, depth, validity, coords), every tensor on `device`.
+
+    augment="device-decode" batches go through DeviceViews(resolution), augment="device" ones through
+    PhotometricAugment; uint8 views (augment="loader", normalize=False: 4x fewer bytes to copy) are normalised
+    there; finished float32 views only move."""
+
+    def __init__(self):
+        super().__init__()
+        self.views = DeviceViews(0)
+        self.photometric = PhotometricAugment()
+
+    @property
+    def errors(self) -> int:
+        return self.views.errors
+
+    def forward(self, batch: dict, device: str | torch.device, resolution: int) -> dict:
+        device = torch.device(device)
+        if "jpeg" in batch:
+            self.views.resolution = resolution
+            batch = self.views(batch, device)
+        batch = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        if "aug1" in batch:
+            return self.photometric(batch)
+        for i in (1, 2):
+            if batch[f"view{i}"].dtype == torch.uint8:
+                batch[f"view{i}"] = imagenet_normalize(batch[f"view{i}"])
         return batch

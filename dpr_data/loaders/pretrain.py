@@ -10,7 +10,9 @@ Per batch (B samples, resolution R, feature map F = ceil(R / 32) for ResNet18: 4
 Augmentations (BYOL / PixPro recipe): random resized crop (scale configurable), horizontal flip p=0.5,
 colour jitter (0.4, 0.4, 0.2, 0.1) p=0.8 in a fixed order, grayscale p=0.2, Gaussian blur (view 1 p=1.0,
 view 2 p=0.1, sigma in [0.1, 2]), solarize (view 2 p=0.2). RGB and depth share the pixel grid (build-scannet
-aligned them), so one box serves both.
+aligned them), so one box serves both. This loader-side path runs on uint8 with OpenCV lookup tables, each step
+rounded as torchvision rounds uint8 images (about 3x faster than float32); augment.PhotometricAugment is the
+float32 version of the same steps (the two agree to under a grey level on average; tested).
 """
 
 from __future__ import annotations
@@ -68,31 +70,89 @@ def crop_box(h: int, w: int, rng: np.random.Generator, scale=(0.08, 1.0), ratio=
     return (w - cw) // 2, (h - ch) // 2, cw, ch
 
 
+class DepthPooler:
+    """Summed-area tables of one depth frame ((H, W) uint16 raw or float metres, 0 = invalid), built once and
+    shared by both views: any box, flipped or not, pools in O(f^2) (the same cells as device.pool_depth_boxes)."""
+
+    def __init__(self, depth: np.ndarray, unit: float = 1.0):
+        self.shape, self.unit = depth.shape, unit
+        self.sums = cv2.integral(depth, sdepth=cv2.CV_64F)  # (H + 1, W + 1), exact for uint16 sums
+        self.counts = cv2.integral((depth > 0).view(np.uint8))
+
+    def pool(self, box: tuple[int, int, int, int], flip: bool, f: int) -> tuple[np.ndarray, np.ndarray]:
+        """(x0, y0, cw, ch) -> (f, f) mean of the valid pixels of each cell of the crop (cells cut after the
+        flip: cell i covers [floor(i*ch/f), floor((i+1)*ch/f)) of the flipped crop), in metres, and validity."""
+        x0, y0, cw, ch = box
+        i = np.arange(f + 1)
+        rows, cols = y0 + (i * ch) // f, x0 + (i * cw) // f
+        if flip:
+            cols = x0 + cw - ((i * cw) // f)[::-1]
+
+        def cells(t: np.ndarray) -> np.ndarray:
+            g = t[rows][:, cols]
+            return g[1:, 1:] - g[:-1, 1:] - g[1:, :-1] + g[:-1, :-1]
+
+        s, n = cells(self.sums), cells(self.counts)
+        ok = n > 0
+        pooled = np.where(ok, s * self.unit / np.maximum(n, 1), 0.0).astype(np.float32)
+        return (pooled[:, ::-1].copy(), ok[:, ::-1].copy()) if flip else (pooled, ok)
+
+
 def pool_depth(depth_m: np.ndarray, f: int) -> tuple[np.ndarray, np.ndarray]:
     """(h, w) metres, 0 = invalid -> (f, f) mean of the valid pixels of each cell, and the cells' validity.
 
     Cell i covers rows [floor(i*h/f), floor((i+1)*h/f)) (and likewise for columns); h, w >= f.
     """
     h, w = depth_m.shape
-    rows = (np.arange(f) * h) // f
-    cols = (np.arange(f) * w) // f
-    valid = depth_m > 0
-    sums = np.add.reduceat(np.add.reduceat(np.where(valid, depth_m, 0.0), rows, axis=0), cols, axis=1)
-    counts = np.add.reduceat(np.add.reduceat(valid.astype(np.int64), rows, axis=0), cols, axis=1)
-    ok = counts > 0
-    return np.where(ok, sums / np.maximum(counts, 1), 0.0).astype(np.float32), ok
+    return DepthPooler(np.ascontiguousarray(depth_m, np.float32)).pool((0, 0, w, h), False, f)
+
+
+_LEVELS = np.arange(256, dtype=np.float32)
+_HUE_LUT = np.repeat(np.arange(256, dtype=np.uint8)[None, :, None], 3, axis=2)  # (1, 256, 3): H, S, V identity
+
+
+def _lut8(values: np.ndarray) -> np.ndarray:
+    return np.clip(values, 0, 255).round().astype(np.uint8)
+
+
+def _gray3(img: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
 
 
 def _jitter(img: np.ndarray, b: float, c: float, s: float, h: float) -> np.ndarray:
-    """img: float32 RGB in [0, 1]; brightness, contrast, saturation factors, hue shift in turns."""
-    img = np.clip(img * b, 0, 1)
-    m = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).mean()
-    img = np.clip((img - m) * c + m, 0, 1)
-    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)[..., None]
-    img = np.clip(gray + (img - gray) * s, 0, 1)
-    hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)  # float: H in [0, 360)
-    hsv[..., 0] = (hsv[..., 0] + 360.0 * h) % 360.0
-    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    """img: (R, R, 3) uint8 RGB; brightness, contrast, saturation factors, hue shift in turns; torchvision's
+    formulas in a fixed order, each step rounded to uint8 (as torchvision does on uint8 images)."""
+    img = cv2.LUT(img, _lut8(_LEVELS * b))
+    r, g, bl, _ = cv2.mean(img)
+    m = 0.299 * r + 0.587 * g + 0.114 * bl  # the mean of the grayscale image
+    img = cv2.LUT(img, _lut8((_LEVELS - m) * c + m))
+    img = cv2.addWeighted(img, float(s), _gray3(img), float(1.0 - s), 0.0)  # saturating: the clamp
+    lut = _HUE_LUT.copy()
+    lut[0, :, 0] = (np.arange(256) + int(round(256 * h))) % 256  # HSV_FULL: hue in 1/256 turns, wrapping
+    return cv2.cvtColor(cv2.LUT(cv2.cvtColor(img, cv2.COLOR_RGB2HSV_FULL), lut), cv2.COLOR_HSV2RGB_FULL)
+
+
+def _gaussian(img: np.ndarray, sigma: float, k: int) -> np.ndarray:
+    """torchvision's GaussianBlur(k, sigma) on uint8, reflect padding; taps beyond 4 sigma (weights under
+    exp(-8) of the centre, under 1e-4 of the mass together) are left out, which halves the work at sigma ~1."""
+    r = min(k // 2, math.ceil(4.0 * sigma))
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    kern = np.exp(-(x ** 2) / (2.0 * sigma ** 2))
+    kern = (kern / kern.sum()).astype(np.float32)
+    return cv2.sepFilter2D(img, -1, kern, kern, borderType=cv2.BORDER_REFLECT_101)
+
+
+def _finish(img: np.ndarray, solarize: bool, normalize: bool) -> np.ndarray:
+    """uint8 (R, R, 3) -> (3, R, R), solarized (x >= 0.5 -> 1 - x) and, with `normalize`, float32
+    ImageNet-normalised on the way: one per-channel lookup table."""
+    v = _LEVELS / 255.0
+    if solarize:
+        v = np.where(_LEVELS >= 128, 1.0 - v, v)  # 128/255 is the first level >= 0.5
+    if normalize:
+        img = cv2.LUT(img, ((v[:, None] - MEAN) / STD).astype(np.float32)[None])
+    elif solarize:
+        img = cv2.LUT(img, _lut8(v * 255.0))
+    return np.ascontiguousarray(img.transpose(2, 0, 1))
 
 
 def blur_kernel_size(resolution: int) -> int:
@@ -112,6 +172,20 @@ def photometric_params(a: ViewAugment, rng: np.random.Generator) -> np.ndarray:
     return np.array([jitter, b, c, s, h, gray, blur, sigma, sol], np.float32)
 
 
+def photometric_u8(img: np.ndarray, p: np.ndarray, normalize: bool = True) -> np.ndarray:
+    """One view's photometric half on the CPU: (R, R, 3) uint8 RGB and its parameters (photometric_params)
+    -> (3, R, R) float32, ImageNet-normalised (uint8 with normalize=False). augment.photometric is the batched
+    float32 twin."""
+    img = np.ascontiguousarray(img)
+    if p[0]:
+        img = _jitter(img, *p[1:5])
+    if p[5]:
+        img = _gray3(img)
+    if p[6]:
+        img = _gaussian(img, float(p[7]), blur_kernel_size(img.shape[0]))
+    return _finish(img, bool(p[8]), normalize)
+
+
 def view_geometry(h: int, w: int, a: ViewAugment, resolution: int, rng: np.random.Generator, scale=(0.08, 1.0)):
     """Draw one view's crop box (x0, y0, cw, ch) in pixels (at least one pixel per feature cell), its flip and
     its normalised coords (x0, y0, x1, y1; x0 and x1 swapped when flipped)."""
@@ -124,40 +198,30 @@ def view_geometry(h: int, w: int, a: ViewAugment, resolution: int, rng: np.rando
     return (x0, y0, cw, ch), flip, (coords[[2, 1, 0, 3]] if flip else coords)
 
 
-def augment_view(rgb: np.ndarray, depth_m: np.ndarray, a: ViewAugment, resolution: int, rng: np.random.Generator,
-                 scale=(0.08, 1.0), on_device: bool = False) -> dict[str, np.ndarray]:
-    """One view of a frame: rgb (H, W, 3) uint8 and depth (H, W) metres on the same grid.
+def augment_view(rgb: np.ndarray, depth: np.ndarray | DepthPooler, a: ViewAugment, resolution: int,
+                 rng: np.random.Generator, scale=(0.08, 1.0), on_device: bool = False,
+                 normalize: bool = True) -> dict[str, np.ndarray]:
+    """One view of a frame: rgb (H, W, 3) uint8 and its depth on the same grid (metres, or a DepthPooler).
 
     on_device: stop after the geometry (crop, resize, flip, depth pooling) and return the view as uint8
-    with its drawn photometric parameters (`aug`), for PhotometricAugment to apply batched on the device."""
-    h, w = depth_m.shape
-    (x0, y0, cw, ch), flip, coords = view_geometry(h, w, a, resolution, rng, scale)
-    f = -(-resolution // ENCODER_STRIDE)
+    with its drawn photometric parameters (`aug`), for PhotometricAugment to apply batched on the device.
+    normalize=False: the augmented view stays uint8 (device.FinishViews normalises it)."""
+    pooler = depth if isinstance(depth, DepthPooler) else DepthPooler(np.ascontiguousarray(depth, np.float32))
+    h, w = pooler.shape
+    box, flip, coords = view_geometry(h, w, a, resolution, rng, scale)
+    x0, y0, cw, ch = box
     crop = rgb[y0:y0 + ch, x0:x0 + cw]
-    interp = cv2.INTER_AREA if cw > resolution else cv2.INTER_LINEAR
+    # area averaging where a crop shrinks 2x or more; below that bilinear is within about a grey level of it
+    # at a fifth of the cost (OpenCV's INTER_AREA is slow for non-integer factors)
+    interp = cv2.INTER_AREA if max(cw, ch) >= 2 * resolution else cv2.INTER_LINEAR
     img8 = cv2.resize(crop, (resolution, resolution), interpolation=interp)
-    d = depth_m[y0:y0 + ch, x0:x0 + cw]
     if flip:
-        img8, d = cv2.flip(img8, 1), d[:, ::-1]
+        img8 = cv2.flip(img8, 1)
+    pooled, valid = pooler.pool(box, flip, -(-resolution // ENCODER_STRIDE))
+    out = {"coords": coords, "depth": pooled[None], "depth_valid": valid[None]}
     if on_device:
-        pooled, valid = pool_depth(np.ascontiguousarray(d), f)
-        return {"view": np.ascontiguousarray(img8.transpose(2, 0, 1)), "coords": coords, "depth": pooled[None],
-                "depth_valid": valid[None], "aug": photometric_params(a, rng)}
-    p = photometric_params(a, rng)
-    img = img8.astype(np.float32) / 255.0
-    if p[0]:
-        img = _jitter(np.ascontiguousarray(img), *p[1:5])
-    if p[5]:
-        img = np.repeat(cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)[..., None], 3, axis=2)
-    if p[6]:
-        k = blur_kernel_size(resolution)
-        img = cv2.GaussianBlur(np.ascontiguousarray(img), (k, k), float(p[7]))
-    if p[8]:
-        img = np.where(img >= 0.5, 1.0 - img, img)
-    pooled, valid = pool_depth(np.ascontiguousarray(d), f)
-    img = (img - MEAN) / STD
-    return {"view": np.ascontiguousarray(img.transpose(2, 0, 1), dtype=np.float32), "coords": coords,
-            "depth": pooled[None], "depth_valid": valid[None]}
+        return {"view": np.ascontiguousarray(img8.transpose(2, 0, 1)), **out, "aug": photometric_params(a, rng)}
+    return {"view": photometric_u8(img8, photometric_params(a, rng), normalize), **out}
 
 
 AUGMENT_MODES = ("loader", "device", "device-decode")
@@ -166,11 +230,11 @@ AUGMENT_MODES = ("loader", "device", "device-decode")
 class PretrainTransform:
     """Decodes one build-scannet sample (jpg + depth.png + json) into two views."""
 
-    def __init__(self, resolution: int, scale=(0.08, 1.0), augment: str = "loader"):
+    def __init__(self, resolution: int, scale=(0.08, 1.0), augment: str = "loader", normalize: bool = True):
         if augment not in AUGMENT_MODES:
             raise ValueError(f"augment must be one of {', '.join(AUGMENT_MODES)}, got {augment!r}")
         self.resolution, self.scale, self.augment = resolution, scale, augment
-        self.on_device = augment == "device"
+        self.on_device, self.normalize = augment == "device", normalize
 
     def _encoded(self, key: str, jpeg: bytes, raw: np.ndarray, unit: float, rng: np.random.Generator) -> dict:
         """augment="device-decode": the JPEG stays encoded; boxes, flips and parameters are drawn here, in the
@@ -197,9 +261,9 @@ class PretrainTransform:
         rgb = decode_member("jpg", members["jpg"])
         if raw.shape != rgb.shape[:2]:
             raise DecodeError(f"depth {raw.shape} and rgb {rgb.shape[:2]} differ in size")
-        depth = raw.astype(np.float32) * unit
-        v1 = augment_view(rgb, depth, VIEW1, self.resolution, rng, self.scale, self.on_device)
-        v2 = augment_view(rgb, depth, VIEW2, self.resolution, rng, self.scale, self.on_device)
+        depth = DepthPooler(raw, unit)
+        v1 = augment_view(rgb, depth, VIEW1, self.resolution, rng, self.scale, self.on_device, self.normalize)
+        v2 = augment_view(rgb, depth, VIEW2, self.resolution, rng, self.scale, self.on_device, self.normalize)
         return {"key": key, **{f"{k}1": v for k, v in v1.items()}, **{f"{k}2": v for k, v in v2.items()}}
 
 
@@ -213,7 +277,7 @@ def collate(samples: list[dict]) -> dict:
 
 def pretrain_loader(path: str | os.PathLike, split: str = "train", *, batch_size: int, resolution: int = 224,
                     seed: int = 0, num_workers: int = 0, scale=(0.08, 1.0), augment: str = "loader",
-                    **kwargs) -> ShardLoader:
+                    normalize: bool = True, **kwargs) -> ShardLoader:
     """A resumable, DDP-aware loader of two-view batches (see the module doc). `loader.transform.resolution`
     can be changed between epochs (the paper: 112 px for 90% of the epochs, then 224).
 
@@ -223,6 +287,8 @@ def pretrain_loader(path: str | os.PathLike, split: str = "train", *, batch_size
     augment="device-decode": the loader decodes only the depth PNG and draws the views' boxes, flips and
     parameters; `DeviceViews(resolution)(batch, device)` (device.py) decodes the JPEGs there (nvjpeg on CUDA),
     crops, flips, pools depth and runs PhotometricAugment: the same views as augment="device" up to
-    resampling (tested)."""
-    return ShardLoader(path, split, PretrainTransform(resolution, scale, augment), collate, batch_size=batch_size,
-                       seed=seed, num_workers=num_workers, **kwargs)
+    resampling (tested).
+    normalize=False (augment="loader"): the fully augmented views come as uint8, a quarter of the bytes to
+    collate, pin and send; `device.FinishViews` (which finishes any mode) normalises them on the device."""
+    return ShardLoader(path, split, PretrainTransform(resolution, scale, augment, normalize), collate,
+                       batch_size=batch_size, seed=seed, num_workers=num_workers, **kwargs)

@@ -49,6 +49,11 @@ class PretrainConfig:
     """Share of the epochs at low resolution (1.0: always low, 0.0: always high)."""
     num_workers: int = 4
     """DataLoader workers per rank."""
+    augment: Literal["loader", "device", "device-decode"] = "loader"
+    """Where the views are made: loader (all augmentations in the DataLoader workers; uint8 views are normalised
+    on the device), device (workers crop, the photometric half runs batched on the device) or device-decode
+    (workers decode only depth; JPEG decode, crops, pooling and photometric on the device: nvjpeg on CUDA).
+    The same seed draws the same boxes and parameters in every mode."""
     seed: int = 0
     """Seeds the model initialisation and the data order."""
     bf16: bool = True

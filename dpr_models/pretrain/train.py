@@ -18,10 +18,10 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from dpr_data.loaders import pretrain_loader
+from dpr_data.loaders import FinishViews, pretrain_loader
 
 from ..checkpoint import load_checkpoint, save_checkpoint
-from ..devices import resolve_device, to_device
+from ..devices import resolve_device
 from ..global_bn import convert_to_global_bn
 from ..optim.lars import LARS
 from ..optim.schedules import cosine_lr, momentum
@@ -55,7 +55,8 @@ def train(cfg: PretrainConfig) -> dict:
     optimizer = LARS([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
     loader = pretrain_loader(cfg.data, "train", batch_size=cfg.batch_size // world, resolution=cfg.low_resolution,
                              seed=cfg.seed, num_workers=cfg.num_workers, rank=rank, world_size=world,
-                             pin_memory=device.type == "cuda")
+                             pin_memory=device.type == "cuda", augment=cfg.augment, normalize=False)
+    finish = FinishViews()  # the device half of the chosen augment mode
     total = cfg.epochs * len(loader)
     step = 0
     if cfg.resume:
@@ -87,7 +88,7 @@ def train(cfg: PretrainConfig) -> dict:
         epoch = loader.epoch
         loader.transform.resolution = cfg.resolution(epoch)
         for batch in loader:
-            batch = to_device(batch, device)
+            batch = finish(batch, device, loader.transform.resolution)
             lr, m = cosine_lr(step, total, cfg.lr, cfg.final_lr, cfg.warmup_fraction), momentum(step, total, cfg.momentum_start)
             with autocast:
                 res = train_step(model, ddp, optimizer, batch, cfg, lr, m, world)

@@ -135,7 +135,31 @@ def test_device_augment_equals_the_loader_path(shards):
     b = PhotometricAugment()(b)
     for k in ("view1", "view2"):
         assert b[k].dtype == torch.float32
-        torch.testing.assert_close(b[k], a[k], atol=2e-4, rtol=0)  # torch's HSV and blur vs OpenCV's
+        levels = (b[k] - a[k]).abs() * 0.229 * 255  # in grey levels (the smallest std)
+        assert levels.mean() < 1.0 and levels.max() < 8  # float32 torch vs the loader's uint8 steps
+
+
+@pytest.mark.parametrize("step", ["brightness", "contrast", "saturation", "hue", "gray", "blur", "solarize", "all"])
+def test_uint8_photometric_steps_match_the_float_reference(step):
+    from dpr_data.loaders.augment import photometric
+    from dpr_data.loaders.pretrain import photometric_u8
+
+    yy, xx = np.mgrid[:64, :64]  # saturated colours everywhere, edges for the blur
+    img = np.stack([128 + 120 * np.sin(xx / 5), 128 + 120 * np.cos(yy / 7), 128 + 110 * np.sin((xx + yy) / 9)], -1)
+    img = img.round().astype(np.uint8)
+    #                jitter  b     c    s    h     gray blur sigma sol
+    p = {"brightness": [1, 1.35, 1.0, 1.0, 0.0, 0, 0, 1.0, 0], "contrast": [1, 1.0, 0.65, 1.0, 0.0, 0, 0, 1.0, 0],
+         "saturation": [1, 1.0, 1.0, 1.2, 0.0, 0, 0, 1.0, 0], "hue": [1, 1.0, 1.0, 1.0, 0.09, 0, 0, 1.0, 0],
+         "gray": [0, 1, 1, 1, 0, 1, 0, 1.0, 0], "blur": [0, 1, 1, 1, 0, 0, 1, 1.7, 0],
+         "solarize": [0, 1, 1, 1, 0, 0, 0, 1.0, 1], "all": [1, 0.8, 1.3, 0.85, -0.07, 0, 1, 0.9, 1]}[step]
+    p = np.array(p, np.float32)
+    ours = photometric_u8(img, p)
+    ref = photometric(torch.from_numpy(img.transpose(2, 0, 1).copy())[None], torch.from_numpy(p)[None])[0].numpy()
+    err = np.abs(ours - ref) * 0.229 * 255  # grey levels; uint8 HSV round trips cost about half a level
+    plain = photometric_u8(img, np.array([0, 1, 1, 1, 0, 0, 0, 1, 0], np.float32))
+    effect = np.abs(plain - ref) * 0.229 * 255  # what the step itself changes
+    assert err.mean() < 1.0 and np.percentile(err, 99) < 8 and err.mean() < effect.mean() / 4, \
+        (err.mean(), np.percentile(err, 99), effect.mean())
 
 
 def test_depth_pooling_on_the_device_equals_pool_depth_for_any_box_and_flip():
@@ -198,3 +222,21 @@ def test_device_views_drop_a_frame_corrupt_inside_its_markers(shards):
     out = views(b, "cpu")
     assert views.errors == 1 and out["view1"].shape[0] == 3 and out["depth1"].shape[0] == 3
     assert out["key"] == [keys_before[0], *keys_before[2:]]
+
+
+def test_finish_views_gives_one_batch_format_for_every_mode(shards):
+    from dpr_data.loaders import FinishViews
+
+    kw = dict(batch_size=5, resolution=64, seed=4, shuffle=False)
+    ref = next(iter(pretrain_loader(shards, "train", **kw)))
+    raw = next(iter(pretrain_loader(shards, "train", normalize=False, **kw)))
+    assert raw["view1"].dtype == torch.uint8 and raw["view1"].shape == (5, 3, 64, 64)
+    finish = FinishViews()
+    exact = finish(raw, "cpu", 64)
+    for k in ("view1", "view2", "coords1", "depth2", "depth_valid1"):
+        torch.testing.assert_close(exact[k], ref[k], atol=1e-6, rtol=0)  # normalising later changes nothing
+    for mode in ("device", "device-decode"):
+        got = finish(next(iter(pretrain_loader(shards, "train", augment=mode, **kw))), "cpu", 64)
+        assert set(got) == set(ref) and all(got[k].dtype == ref[k].dtype for k in ref if k != "key")
+        assert (got["view1"] - ref["view1"]).abs().mean() < 0.05  # the float twin, and roi_align for device-decode
+        torch.testing.assert_close(got["depth1"], ref["depth1"])

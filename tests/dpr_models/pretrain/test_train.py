@@ -66,3 +66,13 @@ def test_instance_method_and_refusing_to_overwrite(shards, tmp_path):
     assert "loss_pix" not in row and row["loss"] == row["loss_ins"]
     with pytest.raises(ValueError, match="pass --resume"):
         train(cfg(shards, tmp_path / "i", max_steps=1, method="instance", checkpoint_every=1))
+
+
+@pytest.mark.parametrize("augment", ["device", "device-decode"])
+def test_every_augment_mode_trains_from_the_same_draws(shards, tmp_path, augment):
+    """The same seed gives the same first-step loss whichever side makes the views (up to resampling and
+    uint8 rounding), and every mode trains on."""
+    ref = train(cfg(shards, tmp_path / "loader", max_steps=2, bf16=False))
+    got = train(cfg(shards, tmp_path / augment, max_steps=2, bf16=False, augment=augment))
+    assert got["step"] == 2 and got["loss"] == pytest.approx(ref["loss"], rel=0.05)
+    assert (tmp_path / augment / "config.json").read_text().count(f'"augment": "{augment}"') == 1
