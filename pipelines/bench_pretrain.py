@@ -1,6 +1,7 @@
 """Benchmark of pretraining throughput: dpr against instance in the same run (the cost of the pixel branch).
 
     python pipelines/bench_pretrain.py [--steps 12] [--batch-size 32] [--resolution 112] [--device auto]
+                                       [--augment loader|device|device-decode] [--workers 2] [--frames 200]
 
 Source: build-scannet shards of a make-sample source. Each method trains --steps steps at a fixed
 resolution (the first two are warm-up and not counted); samples/s is the median over the rest.
@@ -21,6 +22,10 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--resolution", type=int, default=112)
     ap.add_argument("--device", default="auto")
+    ap.add_argument("--augment", default="loader", choices=("loader", "device", "device-decode"),
+                    help="where the views are made (device-decode: nvjpeg and the augmentations on the GPU)")
+    ap.add_argument("--workers", type=int, default=2, help="DataLoader workers")
+    ap.add_argument("--frames", type=int, default=200, help="frames in the sample source")
     ap.add_argument("--work", type=Path, default=Path("bench_out/pretrain"))
     a = ap.parse_args()
     import torch
@@ -31,23 +36,26 @@ def main() -> None:
     from dpr_models.pretrain.config import PretrainConfig
     from dpr_models.pretrain.train import train
 
-    shards = a.work / "shards"
+    shards = a.work / f"shards-{a.frames}"
     if not (shards / "manifest.json").exists():
-        make_sample(a.work / "source", frames=200, scenes={"scene0000_00": "train"}, unique_frames=20)
-        build_scannet(BuildScanNetConfig(source=a.work / "source", out=shards, frame_skip=1, max_invalid_depth=1.0,
+        source = a.work / f"source-{a.frames}"
+        shutil.rmtree(source, ignore_errors=True)
+        make_sample(source, frames=a.frames, scenes={"scene0000_00": "train"}, unique_frames=20)
+        build_scannet(BuildScanNetConfig(source=source, out=shards, frame_skip=1, max_invalid_depth=1.0,
                                          progress=False))
     rows = []
     for method in ("instance", "pixpro", "dpr"):
         run = a.work / f"run-{method}"
         shutil.rmtree(run, ignore_errors=True)
         train(PretrainConfig(data=shards, out=run, method=method, batch_size=a.batch_size, epochs=100,
-                             low_resolution=a.resolution, high_resolution=a.resolution, num_workers=2,
+                             low_resolution=a.resolution, high_resolution=a.resolution, num_workers=a.workers, augment=a.augment,
                              max_steps=a.steps, checkpoint_every=10**9, device=a.device, progress=False))
         with open(run / "metrics.csv") as f:
             sps = [float(r["samples_per_s"]) for r in csv.DictReader(f)][2:]
         rows.append((method, statistics.median(sps)))
     device = a.device if a.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
-    print(f"pretraining at {a.resolution} px, batch {a.batch_size}, on {device} ({torch.get_num_threads()} threads)")
+    print(f"pretraining at {a.resolution} px, batch {a.batch_size}, on {device} ({torch.get_num_threads()} threads), "
+          f"augment={a.augment}, {a.workers} workers")
     print(f"{'method':<10}{'samples/s':>11}{'vs instance':>13}")
     for m, s in rows:
         print(f"{m:<10}{s:>11.1f}{s / rows[0][1]:>12.2f}x")
