@@ -36,11 +36,12 @@ def image_mask(coords1: torch.Tensor, coords2: torch.Tensor, f: int, t: float) -
 
 
 def normalise_depth(depth1: torch.Tensor, depth2: torch.Tensor, valid1: torch.Tensor, valid2: torch.Tensor,
-                    mode: Literal["max", "minmax"] = "max", max_depth: float = 10.0) -> tuple[torch.Tensor, torch.Tensor]:
+                    mode: Literal["max", "minmax"] = "minmax", max_depth: float = 10.0) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 1, F, F) metres of both views -> (B, N) each, in [0, 1].
 
-    "max" (default): divide by a fixed `max_depth` (10 m: the range of ScanNet's sensor), so T' is in metres
-    / 10. "minmax": per frame, over the valid cells of both views together (both views share one scale)."""
+    "minmax" (default): per frame, over the valid cells of both views together (both views share one scale), so
+    T' is a share of the frame's depth range. "max": divide by a fixed `max_depth` (10 m: the range of
+    ScanNet's sensor), so T' is in metres / 10."""
     d1, d2 = depth1.flatten(1), depth2.flatten(1)
     if mode == "max":
         return (d1 / max_depth).clamp(0, 1), (d2 / max_depth).clamp(0, 1)

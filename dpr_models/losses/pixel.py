@@ -51,23 +51,27 @@ GRID = tuple((t, td) for t in (0.3, 0.5, 0.7) for td in (0.3, 0.5, 0.7))
 
 
 def dpr_pixel_loss(x1, x2, k1, k2, coords1, coords2, depth1=None, depth2=None, valid1=None, valid2=None, *,
-                   thresholds=TIED, tau: float = 0.06, depth_norm: str = "max", max_depth: float = 10.0,
+                   thresholds=TIED, tau: float = 0.06, depth_norm: str = "minmax", max_depth: float = 10.0,
                    world_size: int = 1):
     """The pixel loss averaged over threshold settings (T, T'). Without depth (depth1 None) it is PixPro's
     positives (A_image only, T alone). x*/k* (B, C, F, F); coords (B, 4); depth/valid (B, 1, F, F).
-    Returns (loss, mean fraction of cells with positives)."""
+    Returns (loss, mean fraction of cells with positives, mean fraction of A_image's positive pairs that
+    A_depth removed: 0 without depth; near 0 means the depth term changes nothing)."""
     from .masks import depth_mask, image_mask, normalise_depth
 
     f = x1.shape[-1]
     flat = [t.flatten(2) for t in (x1, x2, k1, k2)]
     if depth1 is not None:
         d1, d2 = normalise_depth(depth1, depth2, valid1, valid2, depth_norm, max_depth)
-    losses, fracs = [], []
+    losses, fracs, pruned = [], [], []
     for t, td in thresholds:
         mask = image_mask(coords1, coords2, f, t)
         if depth1 is not None:
-            mask = mask & depth_mask(d1, d2, valid1, valid2, td)
+            both = mask & depth_mask(d1, d2, valid1, valid2, td)
+            pruned.append(1.0 - both.sum() / mask.sum().clamp_min(1))
+            mask = both
         loss, frac = symmetric_pixel_loss(*flat, mask, tau, world_size)
         losses.append(loss)
         fracs.append(frac)
-    return torch.stack(losses).mean(), torch.stack(fracs).mean()
+    pruned_mean = torch.stack(pruned).mean() if pruned else torch.zeros(())
+    return torch.stack(losses).mean(), torch.stack(fracs).mean(), pruned_mean

@@ -37,8 +37,10 @@ class PretrainConfig:
     """Weight of the instance loss."""
     thresholds: Literal["tied", "grid"] = "tied"
     """(T, T') settings averaged: tied = (0.3, 0.3), (0.5, 0.5), (0.7, 0.7); grid = all 9 pairs."""
-    depth_norm: Literal["max", "minmax"] = "max"
-    """How depth is normalised before T': divide by --max-depth, or per-frame min-max over both views."""
+    depth_norm: Literal["max", "minmax"] = "minmax"
+    """How depth is normalised before T': per-frame min-max over the valid cells of both views (T' is then a
+    share of the frame's depth range), or divided by --max-depth (T' = 0.3 is then 3 m at 10 m: it rarely bites
+    indoors). metrics.csv's depth_pruned_fraction shows how many image positives the depth mask removes."""
     max_depth: float = 10.0
     """Metres that normalise to 1 with --depth-norm max."""
     low_resolution: int = 112
@@ -62,6 +64,8 @@ class PretrainConfig:
     """Stop after this many steps (0: run all epochs); the schedules still span all epochs."""
     checkpoint_every: int = 1000
     """Steps between checkpoints (one is always written at the end)."""
+    keep_checkpoints: int = 3
+    """Newest checkpoints kept (older ones are deleted once a new one is written); 0 keeps all."""
     resume: bool = False
     """Continue from OUT/checkpoints/last."""
     device: str = "auto"
@@ -70,14 +74,36 @@ class PretrainConfig:
     """Show a progress bar."""
 
     def __post_init__(self) -> None:
+        def flag(name: str) -> str:
+            return f"--{name.replace('_', '-')}"
+
         for name in ("epochs", "batch_size", "low_resolution", "high_resolution", "checkpoint_every"):
             if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if not 0.0 <= self.switch_fraction <= 1.0:
-            raise ValueError(f"--switch-fraction must be in [0, 1], got {self.switch_fraction}")
+                raise ValueError(f"{flag(name)} must be >= 1, got {getattr(self, name)}")
+        for name in ("max_steps", "num_workers", "keep_checkpoints", "weight_decay", "alpha", "final_lr"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{flag(name)} must be >= 0, got {getattr(self, name)}")
+        for name in ("lr", "tau", "max_depth"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{flag(name)} must be > 0, got {getattr(self, name)}")
+        for name in ("switch_fraction", "momentum_start"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{flag(name)} must be in [0, 1], got {getattr(self, name)}")
+        if not 0.0 <= self.warmup_fraction < 1.0:
+            raise ValueError(f"--warmup-fraction must be in [0, 1), got {self.warmup_fraction}")
 
     def resolution(self, epoch: int) -> int:
         return self.low_resolution if epoch < round(self.switch_fraction * self.epochs) else self.high_resolution
+
+    # what a resume may change: how the run executes, not what it computes
+    RESUMABLE = ("resume", "progress", "device", "num_workers", "max_steps", "checkpoint_every", "keep_checkpoints",
+                 "augment")
+
+    def resume_mismatch(self, saved: dict) -> list[str]:
+        """The options that differ from a run's saved config.json (those outside RESUMABLE)."""
+        now = self.to_json()
+        return [f"--{k.replace('_', '-')} {now[k]} (the run has {saved[k]})" for k in sorted(now)
+                if k not in self.RESUMABLE and k in saved and saved[k] != now[k]]
 
     def to_json(self) -> dict:
         d = asdict(self)

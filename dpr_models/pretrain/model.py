@@ -93,9 +93,9 @@ def _losses(out: dict, batch: dict, cfg: PretrainConfig, world_size: int) -> dic
         return res
     depth = ((batch["depth1"], batch["depth2"], batch["depth_valid1"], batch["depth_valid2"])
              if cfg.method == "dpr" else (None, None, None, None))
-    pix, frac = dpr_pixel_loss(out["x1"].float(), out["x2"].float(), out["k1"].float(), out["k2"].float(),
+    pix, frac, pruned = dpr_pixel_loss(out["x1"].float(), out["x2"].float(), out["k1"].float(), out["k2"].float(),
                                batch["coords1"], batch["coords2"], *depth,
                                thresholds=TIED if cfg.thresholds == "tied" else GRID, tau=cfg.tau,
                                depth_norm=cfg.depth_norm, max_depth=cfg.max_depth, world_size=world_size)
-    res.update(loss_pix=pix, positive_fraction=frac, loss=pix + cfg.alpha * ins)
+    res.update(loss_pix=pix, positive_fraction=frac, depth_pruned_fraction=pruned, loss=pix + cfg.alpha * ins)
     return res

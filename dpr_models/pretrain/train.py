@@ -12,6 +12,7 @@ import csv
 import json
 import logging
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -29,7 +30,8 @@ from .config import PretrainConfig
 from .model import PretrainModel, batch_loss
 
 log = logging.getLogger(__name__)
-METRICS = ("step", "epoch", "resolution", "loss", "loss_pix", "loss_ins", "positive_fraction", "lr", "momentum",
+METRICS = ("step", "epoch", "resolution", "loss", "loss_pix", "loss_ins", "positive_fraction",
+           "depth_pruned_fraction", "lr", "momentum",
            "trust_ratio_mean", "trust_ratio_min", "trust_ratio_max", "samples_per_s")
 
 
@@ -62,6 +64,10 @@ def train(cfg: PretrainConfig) -> dict:
     if cfg.resume:
         if not (ckpts / "last").exists():
             raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
+        saved = json.loads((ckpts / "last" / "config.json").read_text())
+        changed = cfg.resume_mismatch(saved)
+        if changed:
+            raise ValueError(f"{out}: --resume with other options than the run's: {'; '.join(changed)}")
         state = load_checkpoint(ckpts / "last", model, optimizer)
         step = state["step"]
         loader.load_state_dict(state["loader"])
@@ -73,11 +79,14 @@ def train(cfg: PretrainConfig) -> dict:
         from torch.utils.tensorboard import SummaryWriter
 
         tb = SummaryWriter(str(out / "tb"))
-        new = not (out / "metrics.csv").exists() or not cfg.resume
-        metrics_file = open(out / "metrics.csv", "w" if new else "a", newline="")
+        kept = []
+        if cfg.resume and (out / "metrics.csv").exists():  # rows of steps after the checkpoint are redone
+            with open(out / "metrics.csv", newline="") as f:
+                kept = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
+        metrics_file = open(out / "metrics.csv", "w", newline="")
         writer = csv.DictWriter(metrics_file, METRICS)
-        if new:
-            writer.writeheader()
+        writer.writeheader()
+        writer.writerows({k: r.get(k, "") for k in METRICS} for r in kept)
     last_stop = min(total, cfg.max_steps) if cfg.max_steps else total
     bar = tqdm(total=last_stop, initial=step, unit="step", desc=f"pretrain {cfg.method}",
                disable=not cfg.progress or rank != 0, dynamic_ncols=True)
@@ -112,6 +121,7 @@ def train(cfg: PretrainConfig) -> dict:
                     metrics_file.flush()
                     save_checkpoint(ckpts / f"{step:08d}", model, model.encoder, optimizer, cfg.to_json(),
                                     {"step": step, "loader": loader.state_dict()})
+                    prune_checkpoints(ckpts, cfg.keep_checkpoints)
             if step == last_stop:
                 break
     bar.close()
@@ -119,6 +129,13 @@ def train(cfg: PretrainConfig) -> dict:
         metrics_file.close()
         tb.close()
     return row
+
+
+def prune_checkpoints(ckpts: Path, keep: int) -> None:
+    """Delete all but the `keep` newest step folders (0: keep all); `last` always points at the newest."""
+    steps = sorted(p for p in ckpts.iterdir() if p.is_dir() and not p.is_symlink() and p.name.isdigit())
+    for p in steps[:-keep] if keep else []:
+        shutil.rmtree(p)
 
 
 def distribute(model: PretrainModel, world: int):

@@ -2,6 +2,7 @@
 
 import math
 
+import pytest
 import torch
 
 from dpr_models.losses.instance import symmetric_byol_loss
@@ -53,7 +54,7 @@ def test_dpr_loss_falls_over_a_few_steps_on_a_fixed_batch():
     opt = torch.optim.SGD([x1, x2], lr=5.0)
     losses = []
     for _ in range(40):
-        loss, frac = dpr_pixel_loss(x1, x2, k1, k2, coords1, coords2, depth, depth, valid, valid, thresholds=TIED)
+        loss, frac, _ = dpr_pixel_loss(x1, x2, k1, k2, coords1, coords2, depth, depth, valid, valid, thresholds=TIED)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -65,3 +66,30 @@ def test_byol_loss_is_zero_for_aligned_and_four_for_opposite():
     z = torch.randn(3, 8)
     assert torch.allclose(symmetric_byol_loss(z, z, z, z), torch.tensor(0.0), atol=1e-6)
     assert torch.allclose(symmetric_byol_loss(-z, -z, z, z), torch.tensor(4.0), atol=1e-6)
+
+
+def test_settings_are_averaged_and_the_depth_mask_prunes_what_it_should():
+    from dpr_models.losses.masks import depth_mask, image_mask, normalise_depth
+    from dpr_models.losses.pixel import GRID, symmetric_pixel_loss
+
+    torch.manual_seed(1)
+    B, C, f = 3, 8, 4
+    x1, x2, k1, k2 = (torch.randn(B, C, f, f) for _ in range(4))
+    coords1 = torch.tensor([[0.0, 0.0, 0.8, 0.8]] * B)
+    coords2 = torch.tensor([[0.2, 0.1, 1.0, 0.9]] * B)
+    depth = torch.ones(B, 1, f, f)
+    depth[..., 2:] = 4.0  # a depth step down the middle of both views
+    valid = torch.ones(B, 1, f, f, dtype=torch.bool)
+    for settings in (TIED, GRID):
+        loss, frac, pruned = dpr_pixel_loss(x1, x2, k1, k2, coords1, coords2, depth, depth, valid, valid,
+                                            thresholds=settings)
+        d1, d2 = normalise_depth(depth, depth, valid, valid)  # minmax: the step spans the whole range
+        ref, removed = [], []
+        for t, td in settings:
+            img = image_mask(coords1, coords2, f, t)
+            both = img & depth_mask(d1, d2, valid, valid, td)
+            ref.append(symmetric_pixel_loss(*(v.flatten(2) for v in (x1, x2, k1, k2)), both)[0])
+            removed.append(1 - both.sum() / img.sum())
+        assert float(loss) == pytest.approx(float(torch.stack(ref).mean()), rel=1e-6)
+        assert float(pruned) == pytest.approx(float(torch.stack(removed).mean()), rel=1e-6) and 0 < float(pruned) < 1
+    assert float(dpr_pixel_loss(x1, x2, k1, k2, coords1, coords2, thresholds=TIED)[2]) == 0  # pixpro: no depth

@@ -76,3 +76,36 @@ def test_every_augment_mode_trains_from_the_same_draws(shards, tmp_path, augment
     got = train(cfg(shards, tmp_path / augment, max_steps=2, bf16=False, augment=augment))
     assert got["step"] == 2 and got["loss"] == pytest.approx(ref["loss"], rel=0.05)
     assert (tmp_path / augment / "config.json").read_text().count(f'"augment": "{augment}"') == 1
+
+
+def test_resume_after_a_kill_logs_each_step_once_and_refuses_changed_options(shards, tmp_path):
+    import shutil
+
+    from dpr_models.checkpoint import link
+
+    run = tmp_path / "k"
+    train(cfg(shards, run, max_steps=3, keep_checkpoints=0))  # checkpoints at 2 and 3 (the end)
+    ckpts = run / "checkpoints"
+    shutil.rmtree(ckpts / "00000003")  # as if killed after step 3 was logged, before its checkpoint
+    link(ckpts, "last", "00000002")
+    with pytest.raises(ValueError, match=r"--epochs 5 \(the run has 4\)"):
+        train(cfg(shards, run, epochs=5, resume=True))
+    train(cfg(shards, run, resume=True, keep_checkpoints=1))
+    steps = [int(r["step"]) for r in metrics(run)]
+    assert steps == list(range(1, 9))
+    assert sorted(p.name for p in ckpts.iterdir()) == ["00000008", "last"]
+    assert all(0 <= float(r["depth_pruned_fraction"]) <= 1 for r in metrics(run))
+
+
+def test_bad_options_are_one_line_errors(tmp_path):
+    from dpr_models.cli import main
+
+    base = ["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "r")]
+    for argv in (["--tau", "0"], ["--max-steps", "-1"], ["--warmup-fraction", "5"], ["--momentum-start", "2"]):
+        with pytest.raises(SystemExit) as e:  # refused while parsing: tyro's one boxed message, exit 2
+            main([*base, *argv])
+        assert e.value.code == 2
+    assert main([*base, "--device", "bogus"]) == 1
+    if not torch.cuda.is_available():
+        assert main([*base, "--device", "cuda"]) == 1
+    assert not (tmp_path / "r").exists()
