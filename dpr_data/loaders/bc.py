@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -27,6 +26,7 @@ import torch
 
 from .decode import DecodeError, decode_member
 from .pretrain import MEAN, STD
+from .root import ShardRoot
 from .stream import ShardLoader
 
 STATS_NAME = "stats.json"
@@ -111,22 +111,26 @@ def collate(samples: list[dict]) -> dict:
     }
 
 
-def read_stats(root: Path) -> dict:
+def read_stats(root: str | os.PathLike | ShardRoot) -> dict:
+    root = ShardRoot(root)
     try:
-        stats = json.loads((root / STATS_NAME).read_text())
+        stats = root.read_json(STATS_NAME)
     except FileNotFoundError:
         raise ValueError(f"{root / STATS_NAME}: missing (normalize=False reads without it)") from None
-    if stats.get("action") is None:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{root / STATS_NAME}: not readable JSON: {e}") from None
+    if not isinstance(stats, dict) or stats.get("action") is None:
         raise ValueError(f"{root / STATS_NAME}: no train statistics (empty train split)")
     return stats
 
 
 def bc_loader(path: str | os.PathLike, split: str = "train", *, batch_size: int, seed: int = 0, num_workers: int = 0,
               normalize: bool = True, depth: bool = False, **kwargs) -> ShardLoader:
-    """A resumable, DDP-aware loader of BC batches from OUT/<task> (see the module doc)."""
-    root = Path(path)
-    stats = read_stats(root) if normalize else None
+    """A resumable, DDP-aware loader of BC batches from OUT/<task>, a local folder or an fsspec URL (see the
+    module doc)."""
+    root = ShardRoot(path)
     loader = ShardLoader(root, split, None, collate, batch_size=batch_size, seed=seed, num_workers=num_workers, **kwargs)
+    stats = read_stats(root) if normalize else None  # after the manifest: a wrong folder is named as such
     if depth and not loader.manifest.model_extra.get("depth"):
         raise ValueError(f"{root}: demos recorded without depth (collect or convert them with --depth)")
     loader.transform = BCTransform(loader.manifest.model_extra, stats, depth)

@@ -8,26 +8,30 @@ Two measurements on the same split:
 
 from __future__ import annotations
 
+import logging
 import os
+import tarfile
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import psutil
 from tyro.conf import Positional
 
-from .decode import decode_member
+from .decode import DecodeError, decode_member
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class BenchLoader:
     """Measure a loader on a dpr-data output: samples/s, time to first batch, time per stage, peak RSS."""
 
-    path: Positional[Path]
-    """A build-scannet output (kind pretrain) or a demos task folder OUT/<task> (kind bc)."""
+    path: Positional[str]
+    """A build-scannet output (kind pretrain) or a demos task folder OUT/<task> (kind bc): a folder or an
+    fsspec URL."""
     kind: Literal["pretrain", "bc"] = "pretrain"
     """Which stream to measure."""
     split: str = "train"
@@ -39,7 +43,12 @@ class BenchLoader:
     resolution: int = 224
     """Pretrain crop size."""
     batches: int = 20
-    """Batches to time (at most one epoch)."""
+    """Batches to time (at most one epoch); at least 2 (the first is timed apart)."""
+
+    def __post_init__(self) -> None:
+        for name, low in (("workers", 0), ("batch_size", 1), ("resolution", 32), ("batches", 2)):
+            if getattr(self, name) < low:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(self, name)}")
 
 
 class _PeakRSS:
@@ -108,24 +117,27 @@ def measure_stages(cfg: BenchLoader) -> dict[str, float]:
 
     for path, num in loader.shards:
         t = time.perf_counter()
-        for key, members in iter_span(loader.root, ShardSpan(path, 0, num)):
-            times["read"] += time.perf_counter() - t
-            t = time.perf_counter()
-            for ext, data in members.items():
-                decode_member(ext, data)
-            times["decode"] += time.perf_counter() - t
-            t = time.perf_counter()
-            batch.append(transform(key, members, rng))  # decodes again, then augments
-            times["augment"] += time.perf_counter() - t
-            count += 1
-            if len(batch) == cfg.batch_size:
+        try:
+            for key, members in iter_span(loader.root, ShardSpan(path, 0, num)):
+                times["read"] += time.perf_counter() - t
                 t = time.perf_counter()
-                collate(batch)
-                times["collate"] += time.perf_counter() - t
-                batch = []
-            if count >= want:
-                break
-            t = time.perf_counter()
+                for ext, data in members.items():
+                    decode_member(ext, data)
+                times["decode"] += time.perf_counter() - t
+                t = time.perf_counter()
+                batch.append(transform(key, members, rng))  # decodes again, then augments
+                times["augment"] += time.perf_counter() - t
+                count += 1
+                if len(batch) == cfg.batch_size:
+                    t = time.perf_counter()
+                    collate(batch)
+                    times["collate"] += time.perf_counter() - t
+                    batch = []
+                if count >= want:
+                    break
+                t = time.perf_counter()
+        except (tarfile.TarError, EOFError, OSError, DecodeError, ValueError) as e:
+            log.warning("stage split: skipped the rest of %s: %s", loader.root / path, e)
         if count >= want:
             break
     times["augment"] = max(0.0, times["augment"] - times["decode"])  # the transform's own decode is not augmenting

@@ -9,18 +9,18 @@ skips exactly the batches already seen: nothing repeated, nothing skipped.
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import os
 import tarfile
-from pathlib import Path
 from typing import Any, Callable, Iterator, Literal
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from ..shards.manifest import read_manifest
 from .decode import DecodeError
 from .plan import ShardSpan, plan_worker, samples_per_rank
+from .root import ShardRoot
 
 log = logging.getLogger(__name__)
 
@@ -32,9 +32,9 @@ def dist_info() -> tuple[int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
 
 
-def iter_span(root: Path, span: ShardSpan) -> Iterator[tuple[str, dict[str, bytes]]]:
+def iter_span(root: ShardRoot, span: ShardSpan) -> Iterator[tuple[str, dict[str, bytes]]]:
     """Samples [start, stop) of a shard; members of skipped samples are passed over without reading them."""
-    with tarfile.open(root / span.path, mode="r:") as tar:
+    with root.open(span.path) as f, tarfile.open(fileobj=f, mode="r:") as tar:
         index, key, members = -1, None, {}
         for info in tar:
             if not info.isfile():
@@ -56,17 +56,17 @@ def iter_span(root: Path, span: ShardSpan) -> Iterator[tuple[str, dict[str, byte
 
 
 class _Stream(IterableDataset):
-    def __init__(self, root: Path, shards: list[tuple[str, int]], transform: Callable[[str, dict, np.random.Generator], dict],
+    def __init__(self, root: ShardRoot, shards: list[tuple[str, int]], transform: Callable[[str, dict, np.random.Generator], dict],
                  collate: Callable[[list[dict]], dict], *, batch_size: int, seed: int, epoch: int, rank: int,
                  world_size: int, num_workers: int, mode: str, shuffle: bool, shuffle_buffer: int,
-                 skip_batches: list[int], on_error: str, worker_offset: int = 0):
+                 skip_batches: list[int], on_error: str, worker_offset: int = 0, errors=None):
         super().__init__()
         self.root, self.shards, self.transform, self.collate = root, shards, transform, collate
         self.batch_size, self.seed, self.epoch = batch_size, seed, epoch
         self.rank, self.world_size, self.num_workers = rank, world_size, num_workers
         self.mode, self.shuffle, self.shuffle_buffer = mode, shuffle, shuffle_buffer
         self.skip_batches, self.on_error, self.worker_offset = skip_batches, on_error, worker_offset
-        self.errors = 0  # undecodable samples skipped (in this process)
+        self.errors = errors  # a shared counter (multiprocessing.Value) of samples skipped, over all workers
 
     def worker_batches(self, worker: int) -> int:
         per_rank = samples_per_rank(sum(n for _, n in self.shards), self.world_size, self.mode)
@@ -82,6 +82,8 @@ class _Stream(IterableDataset):
                             worker=w, num_workers=self.num_workers, mode=self.mode, shuffle=self.shuffle)
         rng = np.random.default_rng([self.seed, self.epoch, self.rank, w])
         n_batches = self.worker_batches(w)
+        if n_batches == 0:  # a share smaller than one batch: this worker yields nothing (its part is dropped)
+            return
         skip = self.skip_batches[w]
         batch: list[dict] = []
         done = 0
@@ -98,22 +100,34 @@ class _Stream(IterableDataset):
                     batch = []
                     if done == n_batches:
                         return
-        raise RuntimeError(f"worker {w} produced {done} of its {n_batches} batches: too many undecodable samples")
+        raise DecodeError(f"{self.root}: worker {w} produced {done} of its {n_batches} batches: too many undecodable "
+                          f"samples or unreadable shards (see the warnings above)")
+
+    def _skipped(self, what: str, err: Exception, n: int = 1) -> None:
+        if self.on_error == "raise":
+            raise DecodeError(f"{what}: {err}") from None
+        if self.errors is not None:
+            with self.errors.get_lock():
+                self.errors.value += n
+        log.warning("skipped %s: %s", what, err)
 
     def _samples(self, spans: list[ShardSpan], rng: np.random.Generator) -> Iterator[dict]:
         good = 0
         for span in spans:
-            for key, members in iter_span(self.root, span):
-                try:
-                    sample = self.transform(key, members, rng)
-                except (DecodeError, KeyError, ValueError) as e:
-                    if self.on_error == "raise":
-                        raise DecodeError(f"{self.root / span.path}: {key}: {e}") from None
-                    self.errors += 1
-                    log.warning("skipped %s in %s: %s", key, span.path, e)
-                    continue
-                good += 1
-                yield sample
+            seen = 0
+            try:
+                for key, members in iter_span(self.root, span):
+                    seen += 1
+                    try:
+                        sample = self.transform(key, members, rng)
+                    except (DecodeError, KeyError, ValueError) as e:
+                        self._skipped(f"{key} in {self.root / span.path}", e)
+                        continue
+                    good += 1
+                    yield sample
+            except (tarfile.TarError, EOFError, OSError) as e:  # a truncated or damaged shard: its rest is lost
+                self._skipped(f"the rest of {self.root / span.path} (after {seen} samples)", e,
+                              max(1, span.stop - span.start - seen))
         if good == 0:
             raise DecodeError(f"{self.root}: no decodable sample in this worker's part of the split")
 
@@ -142,8 +156,8 @@ class ShardLoader:
                  num_workers: int = 0, mode: Literal["drop", "pad"] = "drop", shuffle: bool = True,
                  shuffle_buffer: int = 256, on_error: Literal["skip", "raise"] = "skip", rank: int | None = None,
                  world_size: int | None = None, **dataloader_kwargs: Any):
-        self.root = Path(path)
-        self.manifest = read_manifest(self.root)
+        self.root = ShardRoot(path)
+        self.manifest = self.root.manifest()
         if split not in self.manifest.splits or not self.manifest.splits[split].shards:
             raise ValueError(f"{self.root}: no shards for split {split!r} (has: {', '.join(self.manifest.splits)})")
         self.split = split
@@ -155,21 +169,35 @@ class ShardLoader:
         self.shuffle, self.shuffle_buffer, self.on_error = shuffle, shuffle_buffer, on_error
         self.dataloader_kwargs = dataloader_kwargs
         self.epoch, self.batches_done = 0, 0
+        if batch_size < 1:
+            raise ValueError(f"batch size must be >= 1, got {batch_size}")
+        if mode not in ("drop", "pad"):
+            raise ValueError(f"mode must be 'drop' or 'pad', got {mode!r}")
+        if on_error not in ("skip", "raise"):
+            raise ValueError(f"on_error must be 'skip' or 'raise', got {on_error!r}")
+        self._errors = multiprocessing.Value("q", 0)
         if self.batches_per_epoch == 0:
             raise ValueError(f"{self.root}: split {split} has too few samples for batch size {batch_size} "
                              f"on {self.world_size} rank(s) x {max(1, num_workers)} worker(s)")
 
     @property
     def samples_per_epoch(self) -> int:
-        """Samples this rank yields per epoch (before batching)."""
-        return samples_per_rank(sum(n for _, n in self.shards), self.world_size, self.mode)
+        """Samples this rank yields per epoch: batches_per_epoch x batch_size. The rank's share (plan.py:
+        floor or ceil of N / world_size) is split over the workers and each drops its last partial batch."""
+        return self.batches_per_epoch * self.batch_size
+
+    @property
+    def errors(self) -> int:
+        """Samples skipped as undecodable so far, over all epochs and DataLoader workers of this loader (a
+        damaged shard counts the samples it lost)."""
+        return int(self._errors.value)
 
     def _dataset(self, skip: list[int], offset: int = 0) -> _Stream:
         return _Stream(self.root, self.shards, self.transform, self.collate, batch_size=self.batch_size, seed=self.seed,
                        epoch=self.epoch, rank=self.rank, world_size=self.world_size,
                        num_workers=max(1, self.num_workers), mode=self.mode, shuffle=self.shuffle,
                        shuffle_buffer=self.shuffle_buffer, skip_batches=skip, on_error=self.on_error,
-                       worker_offset=offset)
+                       worker_offset=offset, errors=getattr(self, "_errors", None))
 
     @property
     def batches_per_epoch(self) -> int:

@@ -95,10 +95,21 @@ def read_manifest(out: str | os.PathLike) -> Manifest:
     """Read and validate OUT/manifest.json; one-line ShardError naming the file on anything wrong."""
     path = Path(out) / MANIFEST_NAME
     try:
-        raw = json.loads(path.read_text())
+        text = path.read_text()
     except FileNotFoundError:
-        raise ShardError(f"{path}: missing (is {out} a dpr-data output?)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        text = None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ShardError(f"{path}: not readable: {e}") from None
+    return parse_manifest(text, str(path), str(out))
+
+
+def parse_manifest(text: str | None, path: str, out: str) -> Manifest:
+    """Validate a manifest's text (None: the file is missing), read from `path` of the output `out`."""
+    if text is None:
+        raise ShardError(f"{path}: missing (is {out} a dpr-data output?)")
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as e:
         raise ShardError(f"{path}: not readable JSON: {e}") from None
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
         raise ShardError(f"{path}: not a {FORMAT} manifest")

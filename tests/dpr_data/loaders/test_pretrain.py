@@ -114,12 +114,11 @@ def corrupt_copy(shards, dst, index: int, jpg) -> tuple:
 
 def test_a_corrupt_sample_is_skipped_and_counted(shards, tmp_path):
     out, bad = corrupt_copy(shards, tmp_path / "o", 2, lambda b: b"not a jpeg")
-    L = pretrain_loader(out, "train", batch_size=3, resolution=32, seed=0, shuffle=False)
-    got = keys(L)
-    assert bad not in got and len(got) == 21  # made up for by reading on
-    ds = L._dataset([0])
-    list(ds)
-    assert ds.errors >= 1
+    for workers in (0, 2):
+        L = pretrain_loader(out, "train", batch_size=3, resolution=32, seed=0, shuffle=False, num_workers=workers)
+        got = keys(L)
+        assert bad not in got and len(got) == 3 * len(L)  # made up for by reading on (21 samples: 7 or 6 batches)
+        assert L.errors >= 1  # counted across worker processes too
     with pytest.raises(Exception, match="undecodable jpg"):
         keys(pretrain_loader(out, "train", batch_size=3, resolution=32, seed=0, shuffle=False, on_error="raise"))
 
@@ -240,3 +239,51 @@ def test_finish_views_gives_one_batch_format_for_every_mode(shards):
         assert set(got) == set(ref) and all(got[k].dtype == ref[k].dtype for k in ref if k != "key")
         assert (got["view1"] - ref["view1"]).abs().mean() < 0.05  # the float twin, and roi_align for device-decode
         torch.testing.assert_close(got["depth1"], ref["depth1"])
+
+
+def test_a_truncated_shard_is_skipped_counted_or_raised(shards, tmp_path):
+    import shutil
+
+    out = tmp_path / "t"
+    shutil.copytree(shards, out)
+    shard = out / "train" / "scannet-train-000000.tar"  # 7 samples
+    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    L = pretrain_loader(out, "train", batch_size=2, resolution=32, seed=0, shuffle=False)
+    got = keys(L)
+    assert len(got) == len(L) * 2 and L.errors >= 3  # the other shards make up for the lost samples
+    with pytest.raises(Exception, match="scannet-train-000000.tar"):
+        keys(pretrain_loader(out, "train", batch_size=2, resolution=32, seed=0, shuffle=False, on_error="raise"))
+
+
+def test_fsspec_urls_read_like_local_folders(shards):
+    import fsspec
+
+    ref = keys(pretrain_loader(shards, "train", batch_size=3, resolution=32, seed=1))
+    assert keys(pretrain_loader(f"file://{shards}", "train", batch_size=3, resolution=32, seed=1)) == ref
+    assert keys(pretrain_loader(f"file://{shards}", "train", batch_size=3, resolution=32, seed=1,
+                                num_workers=2)) == keys(pretrain_loader(shards, "train", batch_size=3, resolution=32,
+                                                                        seed=1, num_workers=2))
+    mem = fsspec.filesystem("memory")
+    for f in shards.rglob("*"):
+        if f.is_file():
+            mem.pipe(f"/dpr-test/{f.relative_to(shards)}", f.read_bytes())
+    assert keys(pretrain_loader("memory://dpr-test", "train", batch_size=3, resolution=32, seed=1)) == ref
+    with pytest.raises(Exception, match="manifest.json: missing"):
+        pretrain_loader("memory://nothing-here", "train", batch_size=3)
+
+
+def test_worker_shares_smaller_than_a_batch_yield_nothing_instead_of_duplicates(shards):
+    # 21 train samples over 2 ranks x 3 workers: shares of 4, 3, 3 samples; batch 3 -> 1 + 1 + 1 batches per rank
+    seen = []
+    for rank in (0, 1):
+        L = pretrain_loader(shards, "train", batch_size=3, resolution=32, seed=0, num_workers=3, rank=rank,
+                            world_size=2)
+        got = keys(L)
+        assert len(got) == len(L) * 3 == L.samples_per_epoch
+        seen += got
+    assert len(seen) == len(set(seen))  # disjoint, nothing repeated
+    L = pretrain_loader(shards, "train", batch_size=4, resolution=32, seed=0, num_workers=3, rank=0, world_size=2)
+    got = keys(L)  # shares 4, 3, 3 with batch 4: one worker has a batch, two have none (and must not hang or raise)
+    assert len(L) == 1 and len(got) == 4 == len(set(got))
+    with pytest.raises(ValueError, match="batch size must be >= 1"):
+        pretrain_loader(shards, "train", batch_size=0)

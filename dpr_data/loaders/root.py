@@ -1,0 +1,64 @@
+"""Where a loader reads a dpr-data output from: a local folder or any fsspec URL.
+
+    ShardRoot("/data/scannet-shards")            # a local folder (plain open, seekable tars)
+    ShardRoot("file:///data/scannet-shards")     # the same through fsspec
+    ShardRoot("s3://bucket/scannet-shards")      # any fsspec filesystem whose package is installed (s3fs, gcsfs,
+                                                 # http(s), memory://, ...); it must be picklable for workers
+Tars are opened as file objects, so a span that starts inside a shard seeks past the members it skips.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import IO
+
+from ..shards.manifest import MANIFEST_NAME, Manifest, parse_manifest
+
+
+class ShardRoot:
+    def __init__(self, path: str | os.PathLike | ShardRoot):
+        if isinstance(path, ShardRoot):
+            self.url, self.fs, self.base = path.url, path.fs, path.base
+            return
+        self.url = os.fspath(path)
+        if "://" in self.url:
+            import fsspec
+
+            try:
+                self.fs, self.base = fsspec.core.url_to_fs(self.url)
+            except (ImportError, ValueError) as e:  # an unknown protocol, or its package missing
+                raise ValueError(f"{self.url}: cannot open this URL with fsspec: {e}") from None
+            self.base = self.base.rstrip("/")
+        else:
+            self.fs, self.base = None, self.url
+
+    def where(self, rel: str) -> str:
+        """rel's location, for messages."""
+        return f"{self.url.rstrip('/')}/{rel}" if self.fs is not None else str(Path(self.base) / rel)
+
+    def open(self, rel: str) -> IO[bytes]:
+        if self.fs is None:
+            return open(Path(self.base) / rel, "rb")
+        return self.fs.open(f"{self.base}/{rel}", "rb")
+
+    def read_text(self, rel: str) -> str:
+        with self.open(rel) as f:
+            return f.read().decode("utf-8")
+
+    def read_json(self, rel: str):
+        return json.loads(self.read_text(rel))
+
+    def manifest(self) -> Manifest:
+        try:
+            text = self.read_text(MANIFEST_NAME)
+        except FileNotFoundError:
+            text = None
+        return parse_manifest(text, self.where(MANIFEST_NAME), self.url)
+
+    def __str__(self) -> str:
+        return self.url
+
+    def __truediv__(self, rel: str) -> str:  # root / "train/x.tar" in messages
+        return self.where(rel)
