@@ -16,6 +16,7 @@ import shutil
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -47,8 +48,9 @@ class CollectDemosConfig:
     """Side of the square camera images."""
     depth: bool = False
     """Also record each camera's depth (uint16 mm)."""
-    shader: str = "minimal"
-    """SAPIEN shader pack of the cameras: minimal (ManiSkill's default for sensors, fastest) or default."""
+    shader: Literal["minimal", "default", "rt", "rt-med", "rt-fast"] = "minimal"
+    """SAPIEN shader pack of the cameras: minimal (ManiSkill's default for sensors, fastest), default, or the ray
+    tracers (rt*: a GPU renderer's job)."""
     max_episode_steps: int = 300
     """Episode limit for the rollouts (motion-planned demos run past the tasks' 50-step default)."""
     seed: int = 0
@@ -96,9 +98,20 @@ def episode_seed(seed: int, attempt: int) -> int:
 # --- worker side ---------------------------------------------------------------------------------------
 
 _ENVS = None
+_INIT_ERROR: str | None = None
 
 
 def _init_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None:
+    """Build the worker's envs; an error is kept and raised by its first attempt, so the main process reports
+    it in one line (an initializer that raises only breaks the pool, and its message is lost)."""
+    global _INIT_ERROR
+    try:
+        _build_worker(cfg, lavapipe_threads)
+    except Exception as e:  # noqa: BLE001 - any start-up failure (bad control mode, shader, policy) is reported
+        _INIT_ERROR = str(e) if isinstance(e, DprDataError) else f"{cfg.task}: {type(e).__name__}: {e}"
+
+
+def _build_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None:
     global _ENVS
     if lavapipe_threads:
         os.environ["LP_NUM_THREADS"] = str(lavapipe_threads)  # one process per core: no oversubscription
@@ -125,6 +138,8 @@ def _init_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None:
 def _attempt(cfg: CollectDemosConfig, staging: Path, k: int) -> dict:
     """Plan from the attempt's seed; if the planner succeeds, render the converted rollout and stage it.
     (A policy expert acts in the recording env directly: its rollout is the trajectory.)"""
+    if _INIT_ERROR is not None:
+        raise ConfigError(_INIT_ERROR)
     seed = episode_seed(cfg.seed, k)
     record = {"attempt": k, "seed": seed, "planner_success": False, "success": False, "staged": None}
     if cfg.policy_path is not None:

@@ -24,9 +24,9 @@ from tyro.conf import Positional
 from ..errors import ConfigError, SourceError
 from ..shards.manifest import Manifest, write_manifest
 from ..shards.output_dir import prepare_output
-from .observations import camera_images, proprio_groups
+from .observations import camera_images, proprio_groups, task_goal
 from .output import KIND, STAGING, StagedTrajectory, clear_task_output, load_staged, stage_trajectory, write_task_output
-from .trajectory import Trajectory
+from .trajectory import Trajectory, check_finite_actions
 
 
 @dataclass(frozen=True)
@@ -101,6 +101,8 @@ def read_observed(g: h5py.Group, task: str, seed: int | None, depth: bool, where
     cams = {c: {k: v[:T] for k, v in _read_group(cams_group[c]).items()} for c in cams_group}
     groups = proprio_groups(agent, extra, None, where)
     rgb, dep = camera_images(cams, depth, where)
+    if depth and set(dep) != set(rgb):
+        raise SourceError(f"{where}: --depth asked for, but camera(s) {sorted(set(rgb) - set(dep))} have no depth")
     success = np.asarray(g["success"][()], bool) if "success" in g else np.zeros(T, bool)
     done = np.zeros(T, bool)
     for k in ("terminated", "truncated", "dones"):
@@ -108,7 +110,8 @@ def read_observed(g: h5py.Group, task: str, seed: int | None, depth: bool, where
             done |= np.asarray(g[k][()], bool)
     done[-1] = True
     rewards = np.asarray(g["rewards"][()], np.float32) if "rewards" in g else np.full(T, np.nan, np.float32)
-    return Trajectory(task=task, seed=seed, images=rgb, depths=dep, proprio=groups, goal=groups["goal_pos"],
+    goal = np.ascontiguousarray(task_goal(extra, where).reshape(T, -1))
+    return Trajectory(task=task, seed=seed, images=rgb, depths=dep, proprio=groups, goal=goal,
                       actions=actions, rewards=rewards, success=success, done=done, source=where)
 
 
@@ -120,8 +123,11 @@ def _episodes(path: Path) -> tuple[dict, list[dict]]:
         raise SourceError(f"{js}: missing (ManiSkill writes it beside the .h5)") from None
     except (OSError, ValueError) as e:
         raise SourceError(f"{js}: not readable JSON: {e}") from None
-    if "env_info" not in meta or "episodes" not in meta:
+    if not isinstance(meta, dict) or "env_info" not in meta or "episodes" not in meta:
         raise SourceError(f"{js}: no env_info/episodes: not a ManiSkill trajectory json")
+    for i, ep in enumerate(meta["episodes"]):
+        if not isinstance(ep, dict) or not isinstance(ep.get("episode_id"), int):
+            raise SourceError(f"{js}: episodes[{i}] has no integer episode_id")
     return meta["env_info"], meta["episodes"]
 
 
@@ -157,6 +163,7 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
             raise SourceError(f"{path}: has no observations and its actions are in {file_mode}; only pd_joint_pos "
                               f"files (motion planning) are replayed here")
         control_mode = file_mode if observed else cfg.control_mode
+        _preflight(h5, episodes, observed, task, cfg.depth, path)  # bad input is refused before OUT is touched
         out = Path(cfg.out) / task
         old = prepare_output(out, KIND, cfg.output_config(), cfg.overwrite, clear_task_output)
         if old is not None and old.complete:
@@ -183,8 +190,6 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
                                                      cfg.max_episode_steps)
                             action_space = envs.record.action_space
                         actions = np.asarray(_need(g, "actions", where)[()], np.float32)
-                        if not np.isfinite(actions).all():
-                            raise SourceError(f"{where}: actions are not finite")
                         traj = envs.render_joint_actions(actions, _seed(ep), source=where)
                     st = stage_trajectory(traj, tid, staging, f"traj-{tid:06d}", action_space)
                 staged.append(st)
@@ -199,7 +204,9 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
     manifest = Manifest(
         kind=KIND, config=cfg.output_config(), task=task, control_mode=control_mode, **layout,
         image_size=cfg.image_size if not observed else int(_image_side(staged[0])), depth=cfg.depth,
-        max_episode_steps=env_info.get("max_episode_steps") if observed else cfg.max_episode_steps,
+        # evaluation needs room for the demos' length (motion-planned ones run past ManiSkill's 50-step limit)
+        max_episode_steps=max(env_info.get("max_episode_steps") or 0, cfg.max_episode_steps,
+                              max(s.length for s in staged)),
         robot=robot, expert=f"file:{path.name}", attempts=len(staged), trajectories=len(staged), successes=sum(s.success for s in staged),
         success_rate=sum(s.success for s in staged) / len(staged),
         source=f"{path} ({'observations from the file' if observed else 'replayed and rendered by dpr'})",
@@ -207,6 +214,18 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
     manifest = write_task_output(out, task, staged, cfg.seed, cfg.shard_max_samples, cfg.shard_max_bytes, manifest)
     shutil.rmtree(staging, ignore_errors=True)
     return manifest
+
+
+def _preflight(h5: h5py.File, episodes: list[dict], observed: bool, task: str, depth: bool, path: Path) -> None:
+    """Read every trajectory once (no encoding) so that missing keys, mismatched lengths and NaN actions are
+    reported before the output folder is created, resumed or (with --overwrite) cleared."""
+    for ep in episodes:
+        where = f"{path}:traj_{ep['episode_id']}"
+        g = h5[f"traj_{ep['episode_id']}"]
+        if observed:
+            read_observed(g, task, _seed(ep), depth, where)
+        else:
+            check_finite_actions(np.asarray(_need(g, "actions", where)[()], np.float32), where)
 
 
 def _image_side(st: StagedTrajectory) -> int:

@@ -7,6 +7,8 @@ ManiSkill 2  obs/agent/{qpos,qvel,base_pose}, obs/extra/{tcp_pose, goal_pos}, ob
 Groups (Panda: 7 arm joints + 2 finger joints): joint_pos (7), gripper_pos (2), joint_vel (7), gripper_vel (2),
 tcp_pos (3, metres, world frame), tcp_rot (4, quaternion wxyz), goal_pos (3), tcp_to_goal (3), then every
 other agent/extra entry the task exposes (is_grasped, base_pose, object poses, ...) under its own name.
+ManiSkill 2's soft-body tasks name their goal `target` (see task_goal) and Fill/Excavate's bucket arm has no
+gripper joints: their gripper groups are absent.
 """
 
 from __future__ import annotations
@@ -24,32 +26,50 @@ def _flat(a: np.ndarray, n: int) -> np.ndarray:
     return np.asarray(a, dtype=np.float32).reshape(n, -1)
 
 
+def task_goal(extra: Mapping[str, np.ndarray], where: str = "") -> np.ndarray:
+    """The goal as the task exposes it: obs/extra/goal_pos (ManiSkill 3, ManiSkill 2's rigid tasks) or
+    obs/extra/target (ManiSkill 2's soft-body tasks: Fill-v0 the beaker's xy, Hang-v0 the rod's pose,
+    Excavate-v0 the amount to lift)."""
+    for key in ("goal_pos", "target"):
+        if key in extra:
+            return np.asarray(extra[key], np.float32)
+    raise SourceError(f"{where}: observation has no 'goal_pos' or 'target' and the task gives no goal")
+
+
 def proprio_groups(agent: Mapping[str, np.ndarray], extra: Mapping[str, np.ndarray], goal: np.ndarray | None,
                    where: str = "") -> dict[str, np.ndarray]:
-    """Named (T, d) float32 groups, in a fixed order."""
+    """Named (T, d) float32 groups, in a fixed order. `goal` (T, 3) positions, or None for the observation's own
+    goal (task_goal): a goal_pos, or a soft-body task's target, whose position part (xy, xyz, or a pose's
+    position, with the pose's quaternion as goal_rot) gives goal_pos and tcp_to_goal, and which is kept whole as
+    `target` otherwise. Groups of width 0 (a bucket arm's gripper joints) are left out."""
     for name, src in (("qpos", agent), ("qvel", agent), ("tcp_pose", extra)):
         if name not in src:
             raise SourceError(f"{where}: observation has no '{name}'")
     qpos, qvel, tcp = (np.asarray(x, np.float32) for x in (agent["qpos"], agent["qvel"], extra["tcp_pose"]))
     n = len(qpos)
-    if goal is None:
-        if "goal_pos" not in extra:
-            raise SourceError(f"{where}: observation has no 'goal_pos' and the task gives no goal")
-        goal = extra["goal_pos"]
-    goal = _flat(goal, n)
+    positional = goal is not None or "goal_pos" in extra
+    goal = _flat(goal if goal is not None else task_goal(extra, where), n)
+    d = goal.shape[1]
     groups = {
         "joint_pos": qpos[:, :ARM_JOINTS], "gripper_pos": qpos[:, ARM_JOINTS:],
         "joint_vel": qvel[:, :ARM_JOINTS], "gripper_vel": qvel[:, ARM_JOINTS:],
-        "tcp_pos": tcp[:, :3], "tcp_rot": tcp[:, 3:7], "goal_pos": goal[:, :3], "tcp_to_goal": goal[:, :3] - tcp[:, :3],
+        "tcp_pos": tcp[:, :3], "tcp_rot": tcp[:, 3:7],
     }
-    for src, skip in ((agent, {"qpos", "qvel"}), (extra, {"tcp_pose", "goal_pos"})):
+    if positional or d in (2, 3, 7):
+        k = 3 if positional else min(d, 3)
+        groups.update(goal_pos=goal[:, :k], tcp_to_goal=goal[:, :k] - tcp[:, :k])
+        if not positional and d == 7:
+            groups["goal_rot"] = goal[:, 3:7]
+    else:
+        groups["target"] = goal
+    for src, skip in ((agent, {"qpos", "qvel"}), (extra, {"tcp_pose", "goal_pos", "target"})):
         for k in sorted(src):
             if k not in skip and k not in groups:
                 groups[k] = _flat(src[k], n)
     for k, v in groups.items():
         if len(v) != n:
             raise SourceError(f"{where}: '{k}' has {len(v)} steps, qpos has {n}")
-    return {k: np.ascontiguousarray(v) for k, v in groups.items()}
+    return {k: np.ascontiguousarray(v) for k, v in groups.items() if v.shape[1] > 0}
 
 
 def group_slices(groups: Mapping[str, np.ndarray]) -> list[dict]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from ..errors import DprDataError
+from ..errors import ConfigError, DprDataError
 
 LAVAPIPE_ICD = Path("/usr/share/vulkan/icd.d/lvp_icd.json")
 NVIDIA_ICDS = (Path("/usr/share/vulkan/icd.d/nvidia_icd.json"), Path("/etc/vulkan/icd.d/nvidia_icd.json"))
@@ -68,3 +68,7 @@ def make_env(task: str, **kwargs):
         if "physical device" in str(e) or "Vulkan" in str(e):
             raise SimulatorError(f"{task}: no usable Vulkan device ({e}); `make setup` installs Mesa 25 lavapipe") from None
         raise
+    except (AssertionError, KeyError) as e:  # ManiSkill asserts on an unknown control mode or shader pack
+        opts = {k: kwargs[k] for k in ("control_mode", "robot_uids", "sensor_configs") if k in kwargs}
+        raise ConfigError(f"{task}: ManiSkill refused {opts}: {e or type(e).__name__} "
+                          f"(check --control-mode and --shader)") from None

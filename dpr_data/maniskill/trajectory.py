@@ -21,6 +21,12 @@ from .observations import flatten, group_slices
 PNG_COMPRESSION = 1
 
 
+def check_finite_actions(actions: np.ndarray, where: str) -> None:
+    if not np.isfinite(actions).all():
+        bad = int(np.argwhere(~np.isfinite(actions))[0, 0])
+        raise SourceError(f"{where}: action at step {bad} is not finite")
+
+
 @dataclass
 class Trajectory:
     """T steps. Observation arrays hold the observation *before* each step's action."""
@@ -48,9 +54,7 @@ class Trajectory:
         for name, a in arrays.items():
             if len(a) != T:
                 raise SourceError(f"{where}: {name} has {len(a)} steps, actions have {T}")
-        if not np.isfinite(self.actions).all():
-            bad = int(np.argwhere(~np.isfinite(self.actions))[0, 0])
-            raise SourceError(f"{where}: action at step {bad} is not finite")
+        check_finite_actions(self.actions, where)
 
     @property
     def length(self) -> int:

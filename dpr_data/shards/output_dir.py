@@ -27,7 +27,10 @@ def remove_temporaries(out: Path) -> None:
 def prepare_output(out: Path, kind: str, config: dict, overwrite: bool, clear: Callable[[Path], None]) -> Manifest | None:
     """Returns the manifest of an earlier build of the same kind and config (to resume), else None."""
     if not out.exists():
-        out.mkdir(parents=True)
+        try:
+            out.mkdir(parents=True)
+        except OSError as e:  # a regular file on the way, no permission, ...
+            raise OutputError(f"{out}: cannot be created: {e.strerror or e}") from None
         return None
     if not out.is_dir():
         raise OutputError(f"{out}: exists and is not a folder")

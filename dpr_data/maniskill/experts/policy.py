@@ -47,7 +47,10 @@ def load_expert(path: str | Path, name: str = "policy") -> PolicyExpert:
     if not found:
         raise ConfigError(f"--expert policy:{path}: no '{name}' loader registered under the '{GROUP}' entry points "
                           "(reinstall dpr: `make setup`)")
-    return found[0].load()(str(path))
+    try:
+        return found[0].load()(str(path))
+    except (ValueError, OSError, KeyError) as e:  # no checkpoint there, unreadable weights, a foreign config
+        raise ConfigError(f"--expert policy:{path}: {e}") from None
 
 
 def check_compatible(expert: PolicyExpert, task: str, control_mode: str, image_size: int, depth: bool, shader: str,

@@ -133,3 +133,77 @@ def test_cli_one_line_error_and_nothing_written_damaged(tmp_path):
     assert r.stderr.strip().splitlines()[-1].startswith("dpr-data: error: ")
     after = {p: p.read_bytes() for p in (out / "PickCube-v1").rglob("*") if p.is_file()}
     assert after == before  # the earlier output (other options: another file) is refused, untouched
+
+
+def _soft_body(dst: Path, task: str, target) -> Path:
+    """The MS2 fixture reshaped into a ManiSkill 2 soft-body layout: `target` instead of goal_pos, one camera,
+    and for the bucket tasks (Fill, Excavate) a 7-joint arm without gripper joints."""
+    dst.mkdir(parents=True, exist_ok=True)
+    p = dst / f"{task}.rgbd.pd_ee_delta_pose.h5"
+    shutil.copy(MS2, p)
+    js = json.loads(MS2.with_suffix(".json").read_text())
+    js["env_info"]["env_id"] = task
+    p.with_suffix(".json").write_text(json.dumps(js))
+    with h5py.File(p, "r+") as f:
+        for k in f:
+            g = f[k]["obs"]
+            g["extra/target"] = target(g["extra/goal_pos"][()])
+            del g["extra/goal_pos"], g["image/hand_camera"]
+            if task != "Hang-v0":
+                for q in ("qpos", "qvel"):
+                    v = g[f"agent/{q}"][()][:, :7]
+                    del g[f"agent/{q}"]
+                    g[f"agent/{q}"] = v
+    return p
+
+
+@pytest.mark.parametrize("task,target,groups", [
+    ("Fill-v0", lambda g: g[:, :2], {"goal_pos": 2, "tcp_to_goal": 2}),
+    ("Hang-v0", lambda g: np.concatenate([g, np.tile([1.0, 0, 0, 0], (len(g), 1))], 1).astype(np.float32),
+     {"goal_pos": 3, "tcp_to_goal": 3, "goal_rot": 4, "gripper_pos": 2}),
+    ("Excavate-v0", lambda g: g[:, :1] * 0 + 250.0, {"target": 1}),
+])
+def test_soft_body_layouts_convert(task, target, groups, tmp_path):
+    if not MS2.exists():
+        pytest.skip(f"fixture missing: {MS2}")
+    p = _soft_body(tmp_path / "src", task, target)
+    m = convert(p, tmp_path / "out")
+    assert m.task == task and m.cameras == ["base_camera"] and verify(tmp_path / "out" / task).ok
+    widths = {g["name"]: g["stop"] - g["start"] for g in m.proprio_groups}
+    assert {k: widths.get(k) for k in groups} == groups
+    if task != "Hang-v0":
+        assert "gripper_pos" not in widths and "gripper_vel" not in widths and widths["joint_pos"] == 7
+    s = samples(tmp_path / "out" / task)["000000/0003"]
+    with h5py.File(p) as f:
+        want = f["traj_0/obs/extra/target"][3]
+        tcp = f["traj_0/obs/extra/tcp_pose"][3, :3]
+    np.testing.assert_allclose(decode_member("npy", s["goal.npy"]), np.ravel(want))
+    if "tcp_to_goal" in groups:
+        k = groups["tcp_to_goal"]
+        sl = next(slice(g["start"], g["stop"]) for g in m.proprio_groups if g["name"] == "tcp_to_goal")
+        np.testing.assert_allclose(decode_member("npy", s["proprio.npy"])[sl], np.ravel(want)[:k] - tcp[:k], rtol=1e-6)
+
+
+def test_bad_input_never_touches_the_output(tmp_path):
+    out = tmp_path / "out"
+    convert(MS3, out)
+    before = {p: p.read_bytes() for p in (out / "PickCube-v1").rglob("*") if p.is_file()}
+    d = tmp_path / "bad"
+    d.mkdir()
+    p = _copy(MS3, d)
+    with h5py.File(p, "r+") as f:
+        a = f["traj_1/actions"][()]
+        a[3, 0] = np.nan
+        del f["traj_1/actions"]
+        f["traj_1/actions"] = a
+    for target in (out, tmp_path / "fresh"):  # --overwrite over good output, and a new folder
+        r = subprocess.run([sys.executable, "-m", "dpr_data.cli", "convert-demos", str(p), "--out", str(target),
+                            "--overwrite", "--no-progress"], capture_output=True, text=True)
+        assert r.returncode == 1 and "Traceback" not in r.stderr and "traj_1: action at step 3 is not finite" in r.stderr
+    assert {p: p.read_bytes() for p in (out / "PickCube-v1").rglob("*") if p.is_file()} == before
+    assert not (tmp_path / "fresh").exists()
+    js = json.loads(p.with_suffix(".json").read_text())
+    del js["episodes"][0]["episode_id"]
+    p.with_suffix(".json").write_text(json.dumps(js))
+    with pytest.raises(SourceError, match=r"episodes\[0\] has no integer episode_id"):
+        convert(p, tmp_path / "fresh")
