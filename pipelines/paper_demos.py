@@ -1,13 +1,14 @@
 """The paper's demonstration set, as one recipe.
 
-    python pipelines/paper_demos.py OUT [--workers 8] [--scale 0.01] [--ms2-dir DIR]
+    python pipelines/paper_demos.py OUT [--workers 8] [--scale 0.01] [--ms2-dir DIR] [--ycb-expert policy:PATH]
 
 - PickCube-v1 1000 and StackCube-v1 1000 trajectories by ManiSkill's motion planner (the paper used DAPG
   experts for these; their policy checkpoints plug in as `--expert policy:PATH` once that expert exists).
-- PickSingleYCB-v1 6500, when the YCB assets are in MS_ASSET_DIR (otherwise it is reported and skipped).
+- PickSingleYCB-v1 6500, when the YCB assets are in MS_ASSET_DIR and an expert is given (--ycb-expert
+  policy:PATH: ManiSkill 3.0.1 ships no motion-planning solution for it); otherwise reported and skipped.
 - Fill-v0, Hang-v0, Excavate-v0 (190 motion-planned trajectories each) from ManiSkill 2 files replayed with
   ManiSkill 2's own tool (`python -m mani_skill2.trajectory.replay_trajectory -o rgbd -c pd_ee_delta_pose`
-  on a CUDA machine): give their folder as --ms2-dir; each `<Task>*.h5` found there is converted.
+  on a CUDA machine): give their folder as --ms2-dir, holding one `<Task>*.h5` per task (several are an error).
 Every task is split 8/1/1 by trajectory. `--scale` shrinks every count for a trial run. Reruns resume.
 """
 
@@ -31,20 +32,32 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--scale", type=float, default=1.0)
     ap.add_argument("--ms2-dir", type=Path)
+    ap.add_argument("--ycb-expert", help="policy:PATH of a PickSingleYCB-v1 expert (e.g. a DAPG policy)")
     a = ap.parse_args()
     failed = 0
     for task, n in COLLECT.items():
+        expert = "motion-planning"
+        if task == "PickSingleYCB-v1":
+            if not a.ycb_expert:
+                print(f"{task}: skipped: ManiSkill ships no motion-planning solution for it; give --ycb-expert "
+                      "policy:PATH", file=sys.stderr)
+                continue
+            expert = a.ycb_expert
         try:
             m = collect_demos(CollectDemosConfig(task=task, out=a.out, num_trajectories=max(1, round(n * a.scale)),
-                                                 workers=a.workers))
+                                                 workers=a.workers, expert=expert))
             print(f"{task}: {m.model_extra['trajectories']} trajectories, success rate {m.model_extra['success_rate']:.0%}")
         except DprDataError as e:
-            print(f"{task}: skipped: {e}", file=sys.stderr)
-            failed += task != "PickSingleYCB-v1"
+            print(f"{task}: failed: {e}", file=sys.stderr)
+            failed += 1
     for task in MS2_SOFT_BODY:
         files = sorted(a.ms2_dir.glob(f"{task}*.h5")) if a.ms2_dir else []
         if not files:
             print(f"{task}: no ManiSkill 2 file given (--ms2-dir); skipped", file=sys.stderr)
+            continue
+        if len(files) > 1:
+            print(f"{task}: several files in {a.ms2_dir} ({', '.join(f.name for f in files)}); keep one", file=sys.stderr)
+            failed += 1
             continue
         try:
             m = convert_demos(ConvertDemosConfig(file=files[0], out=a.out, depth=True))
