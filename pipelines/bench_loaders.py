@@ -6,7 +6,7 @@ Source: build-scannet shards of a make-sample source (320x240 JPEG + 16-bit dept
 process, one core, over the same samples, in this one run:
 - decode floor: decoding each sample's JPEG and depth PNG, nothing else;
 - dpr: `pretrain_loader` (num_workers=0): two augmented views, boxes, pooled depth, collated;
-- naive: `webdataset.WebDataset(...).decode("rgb")` (its default handlers; depth comes out 8-bit) and per-sample
+- naive: `webdataset.WebDataset(...).decode("torchrgb")` (its default handlers; depth comes out 8-bit) and per-sample
   torchvision transforms for the two views (the BYOL recipe), collated by torch's default_collate.
 Targets (issue 4): dpr >= 70% of the floor, >= 2x the naive pipeline. Also: augment="device" (the CPU does the
 geometry; colour jitter, blur, solarize and normalising run batched in torch on the training device),

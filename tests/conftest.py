@@ -12,6 +12,15 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("DPR_SHARED", REPO.parent / "shared"))
 FIXTURES = SHARED / "fixtures"
+
+
+def free_port() -> str:
+    """A TCP port nobody listens on now, for a test's torch.distributed rendezvous."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return str(s.getsockname()[1])
 SCANNET_FIXTURE = FIXTURES / "scannet" / "scans" / "scene0707_00"
 sys.path.insert(0, str(REPO / "pipelines"))  # the reference port of ScanNet's reader
 

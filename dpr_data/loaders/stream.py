@@ -235,9 +235,19 @@ class ShardLoader:
         self.epoch, self.batches_done = self.epoch + 1, 0
 
     def state_dict(self) -> dict:
-        return {"epoch": self.epoch, "batches_done": self.batches_done, "seed": self.seed}
+        return {"epoch": self.epoch, "batches_done": self.batches_done, "seed": self.seed,
+                "batch_size": self.batch_size, "num_workers": self.num_workers, "world_size": self.world_size,
+                "mode": self.mode}
 
     def load_state_dict(self, state: dict) -> None:
+        """Resume where `state` was taken. The seed must match; mid-epoch the batch size, worker count, world
+        size and mode must too (they decide which samples were already seen); at an epoch boundary they may
+        change."""
         if state.get("seed", self.seed) != self.seed:
             raise ValueError(f"loader state is for seed {state['seed']}, this loader has seed {self.seed}")
+        if int(state["batches_done"]):
+            for k in ("batch_size", "num_workers", "world_size", "mode"):
+                if k in state and state[k] != getattr(self, k):
+                    raise ValueError(f"loader state was taken mid-epoch with {k} {state[k]}, this loader has "
+                                     f"{getattr(self, k)}: resume with the same {k} (or from an epoch boundary)")
         self.epoch, self.batches_done = int(state["epoch"]), int(state["batches_done"])

@@ -41,7 +41,7 @@ class StagedTrajectory:
     seed: int | None
     length: int
     success: bool
-    ret: float
+    ret: float | None  # None: the source recorded no rewards
     source: str
     tar: str
     arrays: str
@@ -146,7 +146,8 @@ def stage_trajectory(traj, trajectory_id: int, staging: Path, name: str, action_
               "action_space": None if action_space is None else {
                   "low": np.asarray(action_space.low).reshape(-1).tolist(),
                   "high": np.asarray(action_space.high).reshape(-1).tolist()}}
-    st = StagedTrajectory(trajectory_id, traj.seed, traj.length, traj.succeeded, float(rewards.sum()),
+    st = StagedTrajectory(trajectory_id, traj.seed, traj.length, traj.succeeded,
+                          float(rewards.sum()) if len(rewards) else None,  # None: the file recorded no rewards
                           traj.source, str(tar), str(arrays), layout)
     write_json_atomic(staging / f"{name}.json", st.to_json())
     return st

@@ -68,7 +68,8 @@ def dpr_pixel_loss(x1, x2, k1, k2, coords1, coords2, depth1=None, depth2=None, v
         mask = image_mask(coords1, coords2, f, t)
         if depth1 is not None:
             both = mask & depth_mask(d1, d2, valid1, valid2, td)
-            pruned.append(1.0 - both.sum() / mask.sum().clamp_min(1))
+            n_img = mask.sum()  # no image positives at this T: nothing to prune
+            pruned.append(torch.where(n_img > 0, 1.0 - both.sum() / n_img.clamp_min(1), torch.zeros(())))
             mask = both
         loss, frac = symmetric_pixel_loss(*flat, mask, tau, world_size)
         losses.append(loss)

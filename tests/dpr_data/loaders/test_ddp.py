@@ -11,6 +11,7 @@ import pytest
 
 from dpr_data.scannet.build import build_scannet
 from dpr_data.scannet.config import BuildScanNetConfig
+from tests.conftest import free_port
 
 RANK_SCRIPT = r"""
 import json, os, sys
@@ -38,7 +39,7 @@ def shards(sample_source, tmp_path_factory):
 def test_two_gloo_ranks_get_equal_disjoint_batches(shards, tmp_path):
     script = tmp_path / "rank.py"
     script.write_text(RANK_SCRIPT)
-    env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29517", "WORLD_SIZE": "2"}
+    env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": free_port(), "WORLD_SIZE": "2"}
     procs = [subprocess.Popen([sys.executable, str(script), str(shards)], env={**env, "RANK": str(r)},
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for r in range(2)]
     outs = [p.communicate(timeout=120) for p in procs]

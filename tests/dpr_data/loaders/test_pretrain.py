@@ -94,6 +94,9 @@ def test_resume_mid_epoch_continues_exactly(shards, workers):
     L2.load_state_dict(state)
     rest = [b["key"] for b in L2]
     assert first + rest == full
+    other = pretrain_loader(shards, "train", batch_size=2, resolution=32, seed=1, num_workers=1)
+    with pytest.raises(ValueError, match="mid-epoch with num_workers"):
+        other.load_state_dict(state)  # which samples were seen depends on the worker split
 
 
 def corrupt_copy(shards, dst, index: int, jpg) -> tuple:
@@ -287,3 +290,36 @@ def test_worker_shares_smaller_than_a_batch_yield_nothing_instead_of_duplicates(
     assert len(L) == 1 and len(got) == 4 == len(set(got))
     with pytest.raises(ValueError, match="batch size must be >= 1"):
         pretrain_loader(shards, "train", batch_size=0)
+
+
+def test_pad_mode_through_the_loader_gives_every_rank_the_same_batches(shards):
+    # 21 samples over 4 ranks: drop gives 5 each (one sample unseen), pad 6 each (three seen twice)
+    for mode, per_rank in (("drop", 5), ("pad", 6)):
+        got = [keys(pretrain_loader(shards, "train", batch_size=1, resolution=32, seed=2, rank=r, world_size=4,
+                                    mode=mode)) for r in range(4)]
+        assert [len(g) for g in got] == [per_rank] * 4
+        flat = [k for g in got for k in g]
+        assert len(set(flat)) == (20 if mode == "drop" else 21)
+    with pytest.raises(ValueError, match="mode must be"):
+        pretrain_loader(shards, "train", batch_size=1, mode="bogus")
+
+
+def test_only_this_projects_member_types_decode(tmp_path):
+    import io
+    import pickle
+
+    from dpr_data.loaders.decode import DecodeError, decode_member
+
+    buf = io.BytesIO()
+    np.save(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)  # an object array: needs unpickling
+    with pytest.raises(DecodeError, match="invalid npy"):
+        decode_member("npy", buf.getvalue())
+    for ext in ("pyd", "pickle", "pth", "pt"):
+        with pytest.raises(DecodeError, match="unknown member type"):
+            decode_member(ext, pickle.dumps({"a": 1}))
+    import cv2
+
+    deep = np.array([[0, 300, 65535]], np.uint16)  # values a uint8 decoder would clip or rescale
+    ok, png = cv2.imencode(".png", deep)
+    got = decode_member("depth.png", png.tobytes())
+    assert got.dtype == np.uint16 and (got == deep).all()

@@ -55,6 +55,22 @@ def test_shards_decode_and_images_are_real(pickcube):
     assert all(r["success"] for r in index)
 
 
+def test_each_trajectory_lies_whole_in_the_shards_of_its_split(pickcube):
+    task_dir, m = pickcube
+    index = {r["trajectory"]: r for r in pq.read_table(task_dir / "index.parquet").to_pylist()}
+    where: dict[int, set[str]] = {}
+    steps: dict[int, int] = {}
+    for split, rec in json.loads((task_dir / "manifest.json").read_text())["splits"].items():
+        urls = [str(task_dir / s["path"]) for s in rec["shards"]]
+        for s in wds.WebDataset(urls, shardshuffle=False) if urls else []:
+            t = int(s["__key__"].split("/")[0])
+            where.setdefault(t, set()).add(split)
+            steps[t] = steps.get(t, 0) + 1
+    assert set(where) == set(index)
+    for t, splits in where.items():  # read from the shards on disk, not from the split function
+        assert splits == {index[t]["split"]} and steps[t] == index[t]["length"]
+
+
 def test_recorded_actions_replayed_from_the_seed_succeed_and_proprio_equals_the_env(pickcube):
     """A fresh env, reset from the recorded seed, stepped with the actions read back from the shards."""
     from dpr_data.maniskill.rollout import ROBOT, to_numpy

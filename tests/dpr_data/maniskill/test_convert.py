@@ -118,23 +118,6 @@ def test_missing_keys_mismatched_lengths_and_nan_actions(tmp_path):
         convert(p, tmp_path / "nojson" / "out")
 
 
-def test_cli_one_line_error_and_nothing_written_damaged(tmp_path):
-    out = tmp_path / "out"
-    convert(MS3, out)
-    before = {p: p.read_bytes() for p in (out / "PickCube-v1").rglob("*") if p.is_file()}
-    d = tmp_path / "bad"
-    d.mkdir()
-    p = _copy(MS3, d)
-    with h5py.File(p, "r+") as f:
-        del f["traj_0/actions"]
-    r = subprocess.run([sys.executable, "-m", "dpr_data.cli", "convert-demos", str(p), "--out", str(out), "--no-progress"],
-                       capture_output=True, text=True)
-    assert r.returncode == 1 and "Traceback" not in r.stderr
-    assert r.stderr.strip().splitlines()[-1].startswith("dpr-data: error: ")
-    after = {p: p.read_bytes() for p in (out / "PickCube-v1").rglob("*") if p.is_file()}
-    assert after == before  # the earlier output (other options: another file) is refused, untouched
-
-
 def _soft_body(dst: Path, task: str, target) -> Path:
     """The MS2 fixture reshaped into a ManiSkill 2 soft-body layout: `target` instead of goal_pos, one camera,
     and for the bucket tasks (Fill, Excavate) a 7-joint arm without gripper joints."""
@@ -196,10 +179,13 @@ def test_bad_input_never_touches_the_output(tmp_path):
         a[3, 0] = np.nan
         del f["traj_1/actions"]
         f["traj_1/actions"] = a
-    for target in (out, tmp_path / "fresh"):  # --overwrite over good output, and a new folder
+    # over good output without and with --overwrite, and into a new folder: the bad data is refused first
+    for target, flags in ((out, []), (out, ["--overwrite"]), (tmp_path / "fresh", ["--overwrite"])):
         r = subprocess.run([sys.executable, "-m", "dpr_data.cli", "convert-demos", str(p), "--out", str(target),
-                            "--overwrite", "--no-progress"], capture_output=True, text=True)
-        assert r.returncode == 1 and "Traceback" not in r.stderr and "traj_1: action at step 3 is not finite" in r.stderr
+                            "--no-progress", *flags], capture_output=True, text=True)
+        line = r.stderr.strip().splitlines()[-1]
+        assert r.returncode == 1 and "Traceback" not in r.stderr and line.startswith("dpr-data: error: ")
+        assert "traj_1: action at step 3 is not finite" in line
     assert {p: p.read_bytes() for p in (out / "PickCube-v1").rglob("*") if p.is_file()} == before
     assert not (tmp_path / "fresh").exists()
     js = json.loads(p.with_suffix(".json").read_text())

@@ -89,7 +89,7 @@ def test_settings_are_averaged_and_the_depth_mask_prunes_what_it_should():
             img = image_mask(coords1, coords2, f, t)
             both = img & depth_mask(d1, d2, valid, valid, td)
             ref.append(symmetric_pixel_loss(*(v.flatten(2) for v in (x1, x2, k1, k2)), both)[0])
-            removed.append(1 - both.sum() / img.sum())
+            removed.append(1 - both.sum() / img.sum() if img.sum() else torch.tensor(0.0))
         assert float(loss) == pytest.approx(float(torch.stack(ref).mean()), rel=1e-6)
         assert float(pruned) == pytest.approx(float(torch.stack(removed).mean()), rel=1e-6) and 0 < float(pruned) < 1
     assert float(dpr_pixel_loss(x1, x2, k1, k2, coords1, coords2, thresholds=TIED)[2]) == 0  # pixpro: no depth

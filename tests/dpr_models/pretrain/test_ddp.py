@@ -9,6 +9,8 @@ import sys
 import torch
 from safetensors.torch import load_file
 
+from tests.conftest import free_port
+
 SCRIPT = r"""
 import os, sys, torch
 from pathlib import Path
@@ -58,7 +60,7 @@ def test_ddp_step_equals_single_process_step(tmp_path):
     single = tmp_path / "single.safetensors"
     subprocess.run([sys.executable, str(script), "single", str(single)], check=True, timeout=300)
     ddp_out = tmp_path / "ddp.safetensors"
-    env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": "29531", "WORLD_SIZE": "2"}
+    env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": free_port(), "WORLD_SIZE": "2"}
     procs = [subprocess.Popen([sys.executable, str(script), "ddp", str(ddp_out)], env={**env, "RANK": str(r)})
              for r in range(2)]
     assert all(p.wait(timeout=300) == 0 for p in procs)
