@@ -39,3 +39,11 @@ def test_split_selects_and_splits_are_disjoint(task_dir):
     val = {k.split("/")[0] for b in bc_loader(task_dir, "val", batch_size=4) for k in b["key"]}
     train = {k.split("/")[0] for b in bc_loader(task_dir, "train", batch_size=4) for k in b["key"]}
     assert val and train and not val & train
+
+
+def test_a_file_url_reads_like_the_folder(task_dir):
+    local = next(iter(bc_loader(task_dir, "train", batch_size=8, shuffle=False)))
+    url = next(iter(bc_loader(f"file://{task_dir}", "train", batch_size=8, shuffle=False)))
+    assert url["key"] == local["key"]
+    torch.testing.assert_close(url["action"], local["action"])  # stats.json read through fsspec too
+    torch.testing.assert_close(url["images"], local["images"])

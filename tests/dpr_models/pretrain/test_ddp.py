@@ -1,4 +1,4 @@
-"""A 2-process gloo DDP step equals a single-process step on the same global batch."""
+"""Two-process gloo DDP: one step equals a single-process step on the same global batch; the CLI trains and resumes."""
 
 from __future__ import annotations
 
@@ -73,3 +73,34 @@ def test_ddp_step_equals_single_process_step(tmp_path):
             torch.testing.assert_close(b[k], a[k], rtol=1e-4, atol=1e-5, msg=k)
         else:
             assert torch.equal(a[k], b[k]), k
+
+
+def test_the_cli_trains_under_two_gloo_ranks(sample_source, tmp_path):
+    """`dpr-train pretrain` as torchrun starts it (RANK, WORLD_SIZE, LOCAL_RANK): both ranks step in lockstep,
+    rank 0 alone writes metrics and checkpoints, and a resume under two ranks continues."""
+    import csv
+
+    from dpr_data.scannet.build import build_scannet
+    from dpr_data.scannet.config import BuildScanNetConfig
+
+    shards = tmp_path / "shards"
+    build_scannet(BuildScanNetConfig(source=sample_source, out=shards, frame_skip=2, workers=1, progress=False))
+    run = tmp_path / "run"
+
+    def launch(*extra: str) -> None:
+        env = {**os.environ, "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": free_port(), "WORLD_SIZE": "2"}
+        cmd = [sys.executable, "-m", "dpr_models.cli", "pretrain", "--data", str(shards), "--out", str(run),
+               "--batch-size", "4", "--epochs", "2", "--low-resolution", "64", "--high-resolution", "64",
+               "--num-workers", "0", "--checkpoint-every", "2", "--no-progress", "--no-bf16", *extra]
+        procs = [subprocess.Popen(cmd, env={**env, "RANK": str(r), "LOCAL_RANK": str(r)}, stderr=subprocess.PIPE,
+                                  text=True) for r in range(2)]
+        errs = [p.communicate(timeout=300)[1] for p in procs]
+        assert all(p.returncode == 0 for p in procs), errs
+
+    launch("--max-steps", "2")
+    launch("--resume")
+    with open(run / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4]  # 10 frames / 2 ranks / 2 per rank: 2 steps per epoch
+    assert all(torch.isfinite(torch.tensor(float(r["loss"]))) for r in rows)
+    assert (run / "checkpoints" / "last").resolve().name == "00000004"
