@@ -13,6 +13,14 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("DPR_SHARED", REPO.parent / "shared"))
 FIXTURES = SHARED / "fixtures"
 
+SCANNET_FIXTURE = FIXTURES / "scannet" / "scans" / "scene0707_00"
+sys.path.insert(0, str(REPO / "pipelines"))  # the reference port of ScanNet's reader
+
+MS2_FILE = FIXTURES / "maniskill2" / "PickCube-v0.rgbd.pd_ee_delta_pose.h5"  # two cameras + depth, ManiSkill 2
+MS3_FILE = FIXTURES / "maniskill3" / "PickCube-v1.rgb.pd_ee_delta_pose.h5"  # one camera, ManiSkill 3 (runs here)
+SAMPLE_SCENES = {"scene0000_00": "train", "scene0011_00": "val"}
+SAMPLE_FRAMES = 22  # frame 20 has lost tracking (see dpr_data/scannet/sample.py)
+
 
 def free_port() -> str:
     """A TCP port nobody listens on now, for a test's torch.distributed rendezvous."""
@@ -21,13 +29,6 @@ def free_port() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return str(s.getsockname()[1])
-SCANNET_FIXTURE = FIXTURES / "scannet" / "scans" / "scene0707_00"
-sys.path.insert(0, str(REPO / "pipelines"))  # the reference port of ScanNet's reader
-
-MS2_FILE = FIXTURES / "maniskill2" / "PickCube-v0.rgbd.pd_ee_delta_pose.h5"  # two cameras + depth, ManiSkill 2
-MS3_FILE = FIXTURES / "maniskill3" / "PickCube-v1.rgb.pd_ee_delta_pose.h5"  # one camera, ManiSkill 3 (runs here)
-SAMPLE_SCENES = {"scene0000_00": "train", "scene0011_00": "val"}
-SAMPLE_FRAMES = 22  # frame 20 has lost tracking (see dpr_data/scannet/sample.py)
 
 
 @pytest.fixture(scope="session")

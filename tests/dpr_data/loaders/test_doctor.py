@@ -18,6 +18,14 @@ def test_bench_loader_reports_stages(sample_source, tmp_path):
     assert r.returncode == 0, r.stderr
     for word in ("samples/s", "first batch after", "peak RSS", "read", "decode", "augment", "collate"):
         assert word in r.stdout
+    import re
+
+    stages = {m[0]: (float(m[1]), float(m[2])) for m in re.findall(r"^\s+(read|decode|augment|collate)\s+([\d.]+) ms\s+([\d.]+)%",
+                                                                  r.stdout, re.M)}
+    assert set(stages) == {"read", "decode", "augment", "collate"}, r.stdout
+    assert all(ms > 0 for ms, _ in stages.values()) and abs(sum(pct for _, pct in stages.values()) - 100) < 0.5
+    rates = [float(x) for x in re.findall(r"([\d.]+) samples/s", r.stdout)]
+    assert rates and all(x > 0 for x in rates), r.stdout
     r = subprocess.run([sys.executable, "-m", "dpr_data.cli", "bench-loader", str(tmp_path / "nope")],
                        capture_output=True, text=True)
     assert r.returncode == 1 and "Traceback" not in r.stderr and "manifest.json: missing" in r.stderr

@@ -78,6 +78,9 @@ def test_same_seed_same_batches_and_workers_do_not_change_the_epoch(shards):
     a = keys(pretrain_loader(shards, "train", batch_size=3, resolution=32, seed=5))
     b = keys(pretrain_loader(shards, "train", batch_size=3, resolution=32, seed=5))
     assert a == b and len(a) == 21  # 21 train frames: 7 batches of 3
+    x, y = (next(iter(pretrain_loader(shards, "train", batch_size=3, resolution=32, seed=5))) for _ in range(2))
+    for k in ("view1", "view2", "coords1", "depth2", "depth_valid1"):
+        torch.testing.assert_close(x[k], y[k], rtol=0, atol=0)  # the same tensors, not only the same frames
     c = keys(pretrain_loader(shards, "train", batch_size=3, resolution=32, seed=5, num_workers=2))
     assert len(c) == 18 and len(set(c)) == 18  # 11 + 10 samples per worker: 3 + 3 whole batches
 
