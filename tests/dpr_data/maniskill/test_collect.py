@@ -154,3 +154,19 @@ def test_a_worker_that_cannot_start_is_one_line(tmp_path):
     assert r.returncode == 1 and "Traceback" not in r.stderr and "BrokenProcessPool" not in r.stderr, r.stderr
     line = r.stderr.strip().splitlines()[-1]
     assert line.startswith("dpr-data: error: PickCube-v1: ") and "pd_bogus" in line, line
+
+
+def test_depth_members_when_asked(tmp_path):
+    from dpr_data.loaders import bc_loader
+
+    m = collect_demos(CollectDemosConfig(task="PickCube-v1", out=tmp_path, num_trajectories=1, depth=True,
+                                         progress=False))
+    task_dir = tmp_path / "PickCube-v1"
+    assert m.model_extra["depth"] and verify(task_dir).ok
+    s = task_samples(task_dir)["000000/0005"]
+    for cam in m.cameras:
+        d = decode_member(f"{cam}.depth.png", s[f"{cam}.depth.png"])
+        assert d.dtype == np.uint16 and d.shape == (128, 128)
+        assert 50 < np.median(d[d > 0]) < 5000 and d.std() > 10  # millimetres of a real scene, not a constant
+    b = next(iter(bc_loader(task_dir, "train", batch_size=4, depth=True, normalize=False)))
+    assert b["images"].shape[1] == 4  # RGB + depth channel for the rgbd variant
