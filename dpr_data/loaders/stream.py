@@ -59,7 +59,7 @@ class _Stream(IterableDataset):
     def __init__(self, root: ShardRoot, shards: list[tuple[str, int]], transform: Callable[[str, dict, np.random.Generator], dict],
                  collate: Callable[[list[dict]], dict], *, batch_size: int, seed: int, epoch: int, rank: int,
                  world_size: int, num_workers: int, mode: str, shuffle: bool, shuffle_buffer: int,
-                 skip_batches: list[int], on_error: str, worker_offset: int = 0, errors=None):
+                 skip_batches: list[int], on_error: str, errors, worker_offset: int = 0):
         super().__init__()
         self.root, self.shards, self.transform, self.collate = root, shards, transform, collate
         self.batch_size, self.seed, self.epoch = batch_size, seed, epoch
@@ -106,9 +106,8 @@ class _Stream(IterableDataset):
     def _skipped(self, what: str, err: Exception, n: int = 1) -> None:
         if self.on_error == "raise":
             raise DecodeError(f"{what}: {err}") from None
-        if self.errors is not None:
-            with self.errors.get_lock():
-                self.errors.value += n
+        with self.errors.get_lock():
+            self.errors.value += n
         log.warning("skipped %s: %s", what, err)
 
     def _samples(self, spans: list[ShardSpan], rng: np.random.Generator) -> Iterator[dict]:
@@ -197,7 +196,7 @@ class ShardLoader:
                        epoch=self.epoch, rank=self.rank, world_size=self.world_size,
                        num_workers=max(1, self.num_workers), mode=self.mode, shuffle=self.shuffle,
                        shuffle_buffer=self.shuffle_buffer, skip_batches=skip, on_error=self.on_error,
-                       worker_offset=offset, errors=getattr(self, "_errors", None))
+                       worker_offset=offset, errors=self._errors)
 
     @property
     def batches_per_epoch(self) -> int:

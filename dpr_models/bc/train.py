@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import json
 import logging
-import os
 import shutil
 import time
 from pathlib import Path
@@ -26,7 +25,7 @@ from tqdm import tqdm
 
 from dpr_data.loaders import bc_loader
 
-from ..checkpoint import link, load_checkpoint, save_checkpoint, write_json_atomic
+from ..checkpoint import link, load_checkpoint, prune_checkpoints, save_checkpoint, write_json_atomic
 from ..devices import resolve_device, to_device
 from ..optim.schedules import cosine_lr
 from ..policy.policy import BCPolicy, build_policy
@@ -64,14 +63,6 @@ def keep_dataset_metadata(demos: Path, dst: Path) -> None:
     for name in ("manifest.json", "stats.json", "index.parquet"):
         if (demos / name).exists():
             shutil.copyfile(demos / name, dst / name)
-
-
-def _prune(ckpts: Path) -> None:
-    """Keep only the checkpoints `last` and `best` point at."""
-    keep = {os.readlink(ckpts / n) for n in ("last", "best") if (ckpts / n).is_symlink()}
-    for d in ckpts.iterdir():
-        if d.is_dir() and not d.is_symlink() and not d.name.startswith(".") and d.name not in keep:
-            shutil.rmtree(d)
 
 
 def train(cfg: BCConfig) -> dict:
@@ -164,7 +155,7 @@ def train(cfg: BCConfig) -> dict:
         writer.writerow({k: row.get(k, "") if row.get(k) is not None else "" for k in METRICS})
         metrics_file.flush()
         link(ckpts, "last", name)
-        _prune(ckpts)
+        prune_checkpoints(ckpts, linked=("last", "best"))  # only the checkpoints last and best point at
         for k, v in row.items():
             if k not in ("epoch",) and v is not None:
                 tb.add_scalar(f"bc/{k}", v, epoch)

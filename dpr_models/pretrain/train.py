@@ -12,7 +12,6 @@ import csv
 import json
 import logging
 import os
-import shutil
 import time
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from tqdm import tqdm
 
 from dpr_data.loaders import FinishViews, pretrain_loader
 
-from ..checkpoint import load_checkpoint, save_checkpoint
+from ..checkpoint import load_checkpoint, prune_checkpoints, save_checkpoint
 from ..devices import resolve_device
 from ..global_bn import convert_to_global_bn
 from ..optim.lars import LARS
@@ -121,7 +120,7 @@ def train(cfg: PretrainConfig) -> dict:
                     metrics_file.flush()
                     save_checkpoint(ckpts / f"{step:08d}", model, model.encoder, optimizer, cfg.to_json(),
                                     {"step": step, "loader": loader.state_dict()})
-                    prune_checkpoints(ckpts, cfg.keep_checkpoints)
+                    prune_checkpoints(ckpts, cfg.keep_checkpoints or None)  # 0: keep all
             if step == last_stop:
                 break
     bar.close()
@@ -129,13 +128,6 @@ def train(cfg: PretrainConfig) -> dict:
         metrics_file.close()
         tb.close()
     return row
-
-
-def prune_checkpoints(ckpts: Path, keep: int) -> None:
-    """Delete all but the `keep` newest step folders (0: keep all); `last` always points at the newest."""
-    steps = sorted(p for p in ckpts.iterdir() if p.is_dir() and not p.is_symlink() and p.name.isdigit())
-    for p in steps[:-keep] if keep else []:
-        shutil.rmtree(p)
 
 
 def distribute(model: PretrainModel, world: int):
