@@ -92,3 +92,12 @@ def load_checkpoint(directory: Path, model: torch.nn.Module, optimizer: torch.op
     if torch.cuda.is_available() and "cuda0" in rng:
         torch.cuda.set_rng_state_all([rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng])
     return json.loads((directory / "state.json").read_text())
+
+
+def keep_dataset_metadata(demos: Path, dst: Path) -> None:
+    """Copy the demos' manifest, stats and index (kilobytes) into the run: evaluation and the policy expert need
+    the observation layout, the normalisation and the demo seeds, not the shards."""
+    dst.mkdir(exist_ok=True)
+    for name in ("manifest.json", "stats.json", "index.parquet"):
+        if (demos / name).exists():
+            shutil.copyfile(demos / name, dst / name)

@@ -2,7 +2,8 @@
 
     dpr-train pretrain --data OUT --out RUN [--method dpr|pixpro|instance]   ResNet18 pretraining on ScanNet shards
     dpr-train bc --demos OUT/<task> --encoder RUN|FILE|scratch --out RUN    BC finetuning with online evaluation
-    dpr-train eval --policy RUN [--episodes 50 --workers 2]                 success rates in ManiSkill
+    dpr-train eval --policy RUN [--episodes 50 --workers 2]                 success rates in ManiSkill (bc or dapg runs)
+    dpr-train dapg --task T --demos OUT/<task> --out RUN [--algo dapg|rlpd]  a state expert for collect-demos
     dpr-train gradcam --encoder RUN|FILE --data OUT --out DIR                Grad-CAM overlays on ScanNet frames
 """
 
@@ -22,12 +23,14 @@ from dpr_data.loaders import DataError
 from .bc.config import BCConfig, EvalConfig
 from .gradcam import GradcamConfig
 from .pretrain.config import PretrainConfig
+from .rl.config import RLConfig
 
 Command = Union[
     Annotated[PretrainConfig, subcommand("pretrain")],
     Annotated[BCConfig, subcommand("bc")],
     Annotated[EvalConfig, subcommand("eval")],
     Annotated[GradcamConfig, subcommand("gradcam")],
+    Annotated[RLConfig, subcommand("dapg")],
 ]
 
 
@@ -45,6 +48,22 @@ def run(cmd) -> int:
         best = row.get("best")
         print(f"{cmd.out}: epoch {row.get('epoch')}, train loss {row.get('train_loss', float('nan')):.4f}"
               + (f", best success rate {best['success_rate']:.0%} (epoch {best['epoch']})" if best else ""))
+        return 0
+    if isinstance(cmd, RLConfig):
+        from .rl.train import train as train_rl
+
+        row = train_rl(cmd)
+        best = row.get("best")
+        print(f"{cmd.out}: iteration {row['iteration']}, {row['env_steps']} env steps"
+              + (f", best success rate {best['success_rate']:.0%} (iteration {best['iteration']}, "
+                 f"{best['env_steps']} env steps)" if best else ""))
+        return 0
+    if isinstance(cmd, EvalConfig) and is_rl_run(cmd.policy):
+        from .rl.expert import evaluate_run
+
+        res, out = evaluate_run(cmd)
+        print(f"{out}: {res['task']} success rate {res['success_rate']:.0%} ({res['success_rate_metric']}) over "
+              f"{res['episodes']} episodes")
         return 0
     if isinstance(cmd, EvalConfig):
         from .bc.evaluate import evaluate_checkpoint, resolve_checkpoint
@@ -69,6 +88,14 @@ def run(cmd) -> int:
         print(f"{cmd.out}: {len(pngs)} Grad-CAM grid(s): {', '.join(p.name for p in pngs)}")
         return 0
     raise AssertionError(cmd)
+
+
+def is_rl_run(path: Path) -> bool:
+    """A dpr-train dapg run folder or one of its checkpoints (config.json says kind dpr-rl-expert)."""
+    try:
+        return json.loads((Path(path) / "config.json").read_text()).get("kind") == "dpr-rl-expert"
+    except (OSError, ValueError):
+        return False
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,6 +5,7 @@
     FinishViews()(batch, device, resolution)   the device half of any pretrain_loader augment mode
 Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware, resumable (state_dict).
     OnlineObservations(path)   a demos dataset's simulator, observed through the same transform (evaluation)
+    demo_trajectories(path, split)   whole demo trajectories (seed, actions): what RL experts replay
 """
 
 from ..errors import DprDataError as DataError  # what a bad path or manifest raises, for callers to report
@@ -14,5 +15,7 @@ from .device import FinishViews
 from .online import OnlineObservations
 from .pretrain import pretrain_loader
 from .stream import ShardLoader
+from .trajectories import DemoTrajectories, DemoTrajectory, demo_trajectories
 
-__all__ = ["bc_loader", "FinishViews", "OnlineObservations", "pretrain_loader", "ShardLoader", "decode_member", "DecodeError", "DataError"]
+__all__ = ["bc_loader", "FinishViews", "OnlineObservations", "pretrain_loader", "ShardLoader", "decode_member", "DecodeError", "DataError",
+           "demo_trajectories", "DemoTrajectories", "DemoTrajectory"]

@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import json
 import logging
-import shutil
 import time
 from pathlib import Path
 
@@ -25,7 +24,14 @@ from tqdm import tqdm
 
 from dpr_data.loaders import bc_loader
 
-from ..checkpoint import link, load_checkpoint, prune_checkpoints, save_checkpoint, write_json_atomic
+from ..checkpoint import (
+    keep_dataset_metadata,
+    link,
+    load_checkpoint,
+    prune_checkpoints,
+    save_checkpoint,
+    write_json_atomic,
+)
 from ..devices import resolve_device, to_device
 from ..optim.schedules import cosine_lr
 from ..policy.policy import BCPolicy, build_policy
@@ -54,15 +60,6 @@ def validation_loss(policy: BCPolicy, loader, device: torch.device, autocast) ->
             n += len(batch["key"])
     policy.train()
     return total / max(1, n)
-
-
-def keep_dataset_metadata(demos: Path, dst: Path) -> None:
-    """Copy the demos' manifest, stats and index (kilobytes) into the run: evaluation and the policy expert need
-    the observation layout, the normalisation and the demo seeds, not the shards."""
-    dst.mkdir(exist_ok=True)
-    for name in ("manifest.json", "stats.json", "index.parquet"):
-        if (demos / name).exists():
-            shutil.copyfile(demos / name, dst / name)
 
 
 def train(cfg: BCConfig) -> dict:

@@ -1,0 +1,164 @@
+"""The options of `dpr-train dapg` (frozen dataclass; the CLI is generated from it)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+ALGOS = ("dapg", "ppo", "rlpd", "sac")
+ON_POLICY = ("dapg", "ppo")  # the same PPO code; ppo has the demo term off
+# Options that may change on --resume (how long, how often, how visible); everything else must match.
+RESUMABLE = ("total_env_steps", "eval_every", "eval_episodes", "eval_workers", "progress", "resume", "keep_checkpoints")
+
+
+@dataclass(frozen=True)
+class RLConfig:
+    """Train a state-based expert with demo-augmented RL on ManiSkill (DAPG, or RLPD off-policy), from demos."""
+
+    task: str
+    """ManiSkill 3 task id (PickCube-v1, StackCube-v1, ...); the demos must be of this task."""
+    demos: Path
+    """A demos task folder (OUT/<task> of collect-demos or convert-demos): its train split's trajectories are
+    replayed from their seeds in a state env to get (state, action, reward) transitions."""
+    out: Path
+    """Run folder: config.json, metrics.csv, tb/, evals/, demos.safetensors, checkpoints/{last,best}."""
+    algo: Literal["dapg", "ppo", "rlpd", "sac"] = "dapg"
+    """dapg: PPO with DAPG's decaying demo log-likelihood term (ManiSkill2-Learn's form); ppo: the same with
+    the demo term off (from scratch after the warm start); rlpd: SAC with demos mixed into every batch (RLPD)
+    plus the decaying demo term; sac: the same without demos in the batches."""
+    control_mode: str = ""
+    """The action space the expert acts in; must be the demos' ('' : the demos' control mode)."""
+    max_episode_steps: int = 50
+    """Training and evaluation horizon (PickCube/StackCube: ManiSkill's default 50)."""
+    total_env_steps: int = 2_000_000
+    """Stop after this many environment steps (may be raised on --resume)."""
+    steps_per_iteration: int = 4000
+    """Env steps per iteration (all envs together): one PPO batch, or one SAC stretch between checkpoints."""
+    workers: int = 2
+    """CPU env processes (ManiSkill on the CPU runs one env per process)."""
+    num_envs: int = 1
+    """Envs per process: 1 on physx_cpu; a batch of GPU envs on physx_cuda (e.g. 1024)."""
+    sim_backend: Literal["physx_cpu", "physx_cuda"] = "physx_cpu"
+    """physx_cpu: `workers` processes of one env; physx_cuda: one batch of num_envs envs on the GPU."""
+    device: str = "auto"
+    """Where the networks train: cuda, cpu, or auto."""
+    gamma: float = 0.8
+    """Discount (ManiSkill's PickCube baselines: 0.8 with 50-step episodes)."""
+    hidden: int = 256
+    """Width of the three hidden layers of every network."""
+    lr: float = 3e-4
+    """Adam learning rate of every network."""
+    # -- warm start and the demo term ---------------------------------------------------------------------
+    bc_epochs: int = 200
+    """Behaviour-cloning passes over the demos' transitions before any RL (dapg, rlpd; 0: no warm start)."""
+    bc_batch_size: int = 256
+    """Demo transitions per warm-start batch."""
+    demo_weight: float = 0.1
+    """lambda0: weight of the demo term (the demos' negative log-likelihood under the policy) at iteration 0."""
+    demo_decay: float = 0.95
+    """lambda1: the demo term is weighted lambda0 * lambda1^k at iteration k."""
+    obs_norm: Literal["auto", "online", "demos"] = "auto"
+    """Observation normaliser: online (running statistics of every rollout), demos (the demo states' statistics,
+    then frozen: a warm-started off-policy actor keeps the inputs it was fitted on), auto (demos for rlpd, online
+    otherwise: PPO refits every iteration)."""
+    # -- PPO (dapg, ppo) ----------------------------------------------------------------------------------
+    gae_lambda: float = 0.9
+    """GAE lambda."""
+    clip: float = 0.2
+    """PPO ratio clip."""
+    update_epochs: int = 8
+    """Passes over each PPO batch."""
+    minibatch_size: int = 800
+    """Samples per PPO minibatch."""
+    ent_coef: float = 0.0
+    """Entropy bonus."""
+    vf_coef: float = 0.5
+    """Value-loss weight."""
+    target_kl: float = 0.1
+    """Stop an iteration's epochs once the approximate KL passes this (0: never)."""
+    init_log_std: float = -0.5
+    """Initial log standard deviation of the Gaussian policy when there is no warm start."""
+    # -- SAC (rlpd, sac) ----------------------------------------------------------------------------------
+    batch_size: int = 256
+    """Transitions per SAC update (rlpd: half from the demos, half online, as in RLPD)."""
+    updates_per_step: float = 0.5
+    """Gradient updates per env step (the update-to-data ratio)."""
+    buffer_size: int = 1_000_000
+    """Online replay capacity (transitions)."""
+    learning_starts: int = 2000
+    """Env steps before the first SAC update."""
+    critic_warmup: int = 2000
+    """SAC updates of the critics alone before the actor moves (keeps the warm-started policy while Q learns)."""
+    tau: float = 0.01
+    """Target-network Polyak rate."""
+    init_alpha: float = 0.05
+    """Initial entropy temperature (tuned automatically towards entropy -action_dim)."""
+    # -- evaluation, checkpoints --------------------------------------------------------------------------
+    eval_every: int = 5
+    """Iterations between evaluations on held-out seeds (the first and last are always evaluated; 0: never)."""
+    eval_episodes: int = 50
+    """Episodes per evaluation, from seeds disjoint from the demos' (the demos' eval_seeds)."""
+    eval_workers: int = 1
+    """Env processes for evaluation."""
+    keep_checkpoints: int = 1
+    """Iteration checkpoints kept besides last and best."""
+    seed: int = 0
+    """Seeds the networks, the episodes and the sampling."""
+    resume: bool = False
+    """Continue from OUT/checkpoints/last (a kill loses at most the iteration in progress)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_episode_steps", "total_env_steps", "steps_per_iteration", "workers", "num_envs", "hidden",
+                     "update_epochs", "minibatch_size", "batch_size", "buffer_size", "eval_episodes", "eval_workers",
+                     "bc_batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        for name in ("bc_epochs", "learning_starts", "critic_warmup", "eval_every", "keep_checkpoints", "demo_weight",
+                     "ent_coef", "target_kl", "updates_per_step"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+        for name in ("gamma", "gae_lambda", "demo_decay", "tau"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ValueError(f"--{name.replace('_', '-')} must be in (0, 1], got {getattr(self, name)}")
+        if not self.lr > 0 or not self.clip > 0:
+            raise ValueError(f"--lr and --clip must be > 0, got {self.lr} and {self.clip}")
+        if self.sim_backend == "physx_cpu" and self.num_envs != 1:
+            raise ValueError(f"--num-envs {self.num_envs}: ManiSkill runs one env per process on physx_cpu; use "
+                             "--workers N for N env processes (or --sim-backend physx_cuda for batched GPU envs)")
+
+    @property
+    def on_policy(self) -> bool:
+        return self.algo in ON_POLICY
+
+    @property
+    def uses_demo_batches(self) -> bool:
+        return self.algo == "rlpd"
+
+    @property
+    def envs(self) -> int:
+        """Envs stepping together."""
+        return self.num_envs if self.sim_backend == "physx_cuda" else self.workers
+
+    @property
+    def warm_start(self) -> bool:
+        """BC on the demos before RL: dapg and rlpd; ppo and sac start from scratch."""
+        return self.bc_epochs > 0 and self.algo in ("dapg", "rlpd")
+
+    @property
+    def online_norm(self) -> bool:
+        return self.obs_norm == "online" or (self.obs_norm == "auto" and self.algo != "rlpd")
+
+    def demo_weight_at(self, iteration: int) -> float:
+        """lambda0 * lambda1^k; 0 for the from-scratch variants (ppo, sac)."""
+        if self.algo in ("ppo", "sac"):
+            return 0.0
+        return self.demo_weight * self.demo_decay ** iteration
+
+    def evaluates(self, iteration: int, last: bool) -> bool:
+        return self.eval_every > 0 and (iteration == 0 or last or iteration % self.eval_every == 0)
+
+    def to_json(self) -> dict:
+        return {k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}

@@ -1,0 +1,117 @@
+"""Demo transitions for the expert: each train trajectory of a demos folder replayed from its seed in a state env
+(the shards hold images and proprioception, not the simulator's state), in the demos' own control mode.
+
+A replay that does not succeed is left out (its states are not the demo's); the count is reported. The result
+is cached in RUN/demos.safetensors, so a resumed run never replays again.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from dpr_data.loaders import DataError, demo_trajectories
+
+from .envs import make_state_env, state_obs
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class DemoTransitions:
+    obs: torch.Tensor        # (M, D) float32
+    actions: torch.Tensor    # (M, a) float32 in [-1, 1]
+    rewards: torch.Tensor    # (M,) normalized_dense
+    next_obs: torch.Tensor   # (M, D)
+    terminated: torch.Tensor  # (M,) bool: the replay succeeded at that step
+    trajectories: int        # replayed to success
+    replayed: int            # replayed in all
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def save(self, path: Path) -> None:
+        tmp = path.with_name(f".{path.name}.tmp")
+        t = {k: getattr(self, k).contiguous() for k in ("obs", "actions", "rewards", "next_obs", "terminated")}
+        save_file(t, str(tmp), metadata={"trajectories": str(self.trajectories), "replayed": str(self.replayed)})
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path) -> DemoTransitions:
+        from safetensors import safe_open
+
+        with safe_open(str(path), "pt") as f:
+            meta = f.metadata()
+        t = load_file(str(path))
+        return cls(**t, trajectories=int(meta["trajectories"]), replayed=int(meta["replayed"]))
+
+
+def check_demos(demos: Path, task: str, control_mode: str) -> str:
+    """The demos' control mode, after checking they are of `task` and (if given) `control_mode`."""
+    d = demo_trajectories(demos, "train")
+    if d.task != task:
+        raise DataError(f"{demos}: demos of {d.task}, not --task {task}")
+    if control_mode and d.control_mode != control_mode:
+        raise DataError(f"{demos}: demos recorded in {d.control_mode}, not --control-mode {control_mode} (record them "
+                        f"with collect-demos --control-mode {control_mode})")
+    return d.control_mode
+
+
+def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = True) -> DemoTransitions:
+    """Replay the train split's trajectories; every array in float32 and finite, or a DataError naming the step."""
+    d = demo_trajectories(demos, "train")
+    trajs = [t for t in d.trajectories if t.seed is not None]
+    if not trajs:
+        raise DataError(f"{demos}: no train trajectory records its episode seed (nothing to replay)")
+    longest = max(len(t.actions) for t in trajs)
+    env = make_state_env(task, control_mode, longest + 1, d.robot)
+    cols: dict[str, list] = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminated")}
+    ok = 0
+    try:
+        for t in tqdm(trajs, desc=f"replay {task} demos", unit="traj", disable=not progress, dynamic_ncols=True):
+            if not np.isfinite(t.actions).all():
+                step = int(np.flatnonzero(~np.isfinite(t.actions).all(1))[0])
+                raise DataError(f"{demos}: trajectory {t.trajectory} has a non-finite action at step {step}")
+            env.reset(seed=t.seed, options={"reconfigure": True})  # as collect-demos rebuilt its scene
+            obs = state_obs(env)[0]
+            rows = {k: [] for k in cols}
+            succeeded = False
+            for a in t.actions:
+                nxt, r, term, _, info = env.step(torch.from_numpy(np.clip(a, -1, 1))[None])
+                nxt = nxt.cpu().numpy()[0]
+                s = bool(np.asarray(info["success"].cpu()).reshape(-1)[0])
+                for k, v in (("obs", obs), ("actions", np.clip(a, -1, 1)), ("rewards", float(r.cpu().reshape(-1)[0])),
+                             ("next_obs", nxt), ("terminated", s)):
+                    rows[k].append(v)
+                obs = nxt
+                if s:
+                    succeeded = True
+                    break
+            if succeeded:
+                ok += 1
+                for k in cols:
+                    cols[k] += rows[k]
+    finally:
+        env.close()
+    if ok == 0:
+        raise DataError(f"{demos}: none of the {len(trajs)} train trajectories succeeds when replayed from its seed in "
+                        f"a state env ({control_mode}); were they recorded with another robot or control mode?")
+    if ok < len(trajs):
+        log.warning("%s: %d of %d demo replays did not succeed and are left out", demos, len(trajs) - ok, len(trajs))
+    out = DemoTransitions(
+        obs=torch.from_numpy(np.stack(cols["obs"]).astype(np.float32)),
+        actions=torch.from_numpy(np.stack(cols["actions"]).astype(np.float32)),
+        rewards=torch.tensor(cols["rewards"], dtype=torch.float32),
+        next_obs=torch.from_numpy(np.stack(cols["next_obs"]).astype(np.float32)),
+        terminated=torch.tensor(cols["terminated"], dtype=torch.bool), trajectories=ok, replayed=len(trajs))
+    for k in ("obs", "next_obs"):
+        bad = ~torch.isfinite(getattr(out, k)).all(1)
+        if bad.any():
+            raise DataError(f"{demos}: a replayed demo state is not finite (transition {int(bad.nonzero()[0])})")
+    return out

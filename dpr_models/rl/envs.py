@@ -1,0 +1,170 @@
+"""ManiSkill state envs for RL: N CPU processes of one env (gymnasium's AsyncVectorEnv over ManiSkill's
+CPUGymWrapper), or one batch of GPU envs (ManiSkillVectorEnv, as ManiSkill 3's PPO baseline batches them),
+behind one small interface of torch tensors on the training device.
+
+Every episode ends at success (ManiSkill terminates on it) or at the horizon; envs reset themselves in the
+same step and hand back the finished episode's last observation (`final_obs`) for bootstrapping.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dpr_data.loaders import DataError
+
+ROBOT = "panda_wristcam"  # the robot collect-demos records with: the expert sees the same arm it will drive
+
+
+def env_kwargs(control_mode: str, max_episode_steps: int, robot: str | None = ROBOT) -> dict:
+    kw = dict(obs_mode="state", control_mode=control_mode, reward_mode="normalized_dense",
+              max_episode_steps=max_episode_steps)
+    if robot:
+        kw["robot_uids"] = robot
+    return kw
+
+
+def make_state_env(task: str, control_mode: str, max_episode_steps: int, robot: str | None = ROBOT, **kw):
+    """One state env (CPU unless sim_backend says otherwise); simulator failures are one line (DataError)."""
+    from dpr_data.maniskill.runtime import make_env
+
+    return make_env(task, **env_kwargs(control_mode, max_episode_steps, robot), **kw)
+
+
+def state_obs(env) -> np.ndarray:
+    """The flat `state` observation (N, D) of any ManiSkill 3 env, whatever its obs_mode: a recording env
+    rendering cameras gives its state expert the observation it was trained on. (ManiSkill's tasks add object
+    poses to the extra observations only when the obs_mode says 'state', so the mode is switched for the call.)"""
+    u = env.unwrapped
+    mode = u._obs_mode
+    u._obs_mode = "state"
+    try:
+        obs = u.get_obs(u.get_info())
+    finally:
+        u._obs_mode = mode
+    return obs.detach().cpu().numpy() if isinstance(obs, torch.Tensor) else np.asarray(obs)
+
+
+class _CpuFactory:
+    """Picklable env constructor for the worker processes (one torch thread each: one process per core)."""
+
+    def __init__(self, task: str, control_mode: str, max_episode_steps: int, robot: str | None):
+        self.args = (task, control_mode, max_episode_steps, robot)
+
+    def __call__(self):
+        torch.set_num_threads(1)
+        from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
+        return CPUGymWrapper(make_state_env(*self.args))
+
+
+@dataclass
+class Step:
+    obs: torch.Tensor          # (N, D) next observations (the new episode's first one where an episode ended)
+    reward: torch.Tensor       # (N,)
+    terminated: torch.Tensor   # (N,) bool: success (ManiSkill terminates on it)
+    truncated: torch.Tensor    # (N,) bool: the horizon
+    success: torch.Tensor      # (N,) bool
+    final_obs: torch.Tensor    # (N, D): the last observation of an ended episode, else obs
+
+
+class CpuEnvs:
+    """`n` processes of one physx_cpu env each (spawned, so SAPIEN and torch start clean)."""
+
+    def __init__(self, task: str, control_mode: str, max_episode_steps: int, n: int, device: torch.device,
+                 robot: str | None = ROBOT):
+        from gymnasium.vector import AsyncVectorEnv, AutoresetMode
+
+        from dpr_data.maniskill.runtime import check_task
+
+        check_task(task)  # one line for an unknown task or missing assets, before any process starts
+        self.device, self.num_envs = device, n
+        try:
+            self.env = AsyncVectorEnv([_CpuFactory(task, control_mode, max_episode_steps, robot)] * n,
+                                      context="spawn", autoreset_mode=AutoresetMode.SAME_STEP)
+        except Exception as e:  # noqa: BLE001 - a worker that cannot build its env: its message, in one line
+            raise DataError(f"{task}: an env process could not start ({type(e).__name__}: {e})".splitlines()[0]) from None
+        self.obs_dim = int(self.env.single_observation_space.shape[0])
+        self.act_dim = int(self.env.single_action_space.shape[0])
+
+    def _t(self, x, dtype=torch.float32) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x), dtype=dtype, device=self.device)
+
+    def reset(self, seeds: list[int], reconfigure: bool = False) -> torch.Tensor:
+        obs, _ = self.env.reset(seed=[int(s) for s in seeds], options={"reconfigure": True} if reconfigure else None)
+        return self._t(obs)
+
+    def step_async(self, actions: torch.Tensor) -> None:
+        self.env.step_async(actions.detach().cpu().numpy().astype(np.float32))
+
+    def step_wait(self) -> Step:
+        obs, reward, term, trunc, info = self.env.step_wait()
+        final = np.array(obs, copy=True)
+        success = np.asarray(info.get("success", np.zeros(self.num_envs, bool)), bool).copy()
+        if "final_obs" in info:
+            for i in np.flatnonzero(info["_final_obs"]):
+                final[i] = info["final_obs"][i]
+                success[i] = bool(info["final_info"]["success"][i])
+        return Step(self._t(obs), self._t(reward), self._t(term, torch.bool), self._t(trunc, torch.bool),
+                    self._t(success, torch.bool), self._t(final))
+
+    def step(self, actions: torch.Tensor) -> Step:
+        self.step_async(actions)
+        return self.step_wait()
+
+    def close(self) -> None:
+        self.env.close(terminate=True)
+
+
+class GpuEnvs:
+    """One batch of physx_cuda envs with partial resets (ManiSkillVectorEnv), tensors staying on the GPU."""
+
+    def __init__(self, task: str, control_mode: str, max_episode_steps: int, n: int, device: torch.device,
+                 robot: str | None = ROBOT):
+        if not torch.cuda.is_available():
+            raise ValueError("--sim-backend physx_cuda: no CUDA device is available on this machine")
+        from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+        env = make_state_env(task, control_mode, max_episode_steps, robot, num_envs=n, sim_backend="physx_cuda")
+        self.env = ManiSkillVectorEnv(env, n, auto_reset=True, ignore_terminations=False)
+        self.device, self.num_envs = device, n
+        self.obs_dim = int(self.env.single_observation_space.shape[0])
+        self.act_dim = int(self.env.single_action_space.shape[0])
+        self._actions = None
+
+    def reset(self, seeds: list[int], reconfigure: bool = False) -> torch.Tensor:
+        # ManiSkill seeds a GPU batch as a whole, from its first seed
+        obs, _ = self.env.reset(seed=int(seeds[0]), options={"reconfigure": True} if reconfigure else {})
+        return obs.to(self.device).float()
+
+    def step_async(self, actions: torch.Tensor) -> None:
+        self._actions = actions
+
+    def step_wait(self) -> Step:
+        obs, reward, term, trunc, info = self.env.step(self._actions)
+        success = info["success"].clone() if "success" in info else torch.zeros_like(term)
+        final = obs.clone()
+        if "final_observation" in info:
+            done = info["_final_info"]
+            final[done] = info["final_observation"][done]
+            success[done] = info["final_info"]["success"][done]
+        d = self.device
+        return Step(obs.to(d).float(), reward.to(d).float(), term.to(d).bool(), trunc.to(d).bool(), success.to(d).bool(),
+                    final.to(d).float())
+
+    def step(self, actions: torch.Tensor) -> Step:
+        self.step_async(actions)
+        return self.step_wait()
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def make_envs(task: str, control_mode: str, max_episode_steps: int, n: int, sim_backend: str, device: torch.device,
+              robot: str | None = ROBOT):
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+    cls = GpuEnvs if sim_backend == "physx_cuda" else CpuEnvs
+    return cls(task, control_mode, max_episode_steps, n, device, robot)

@@ -1,0 +1,103 @@
+"""A `dpr-train dapg` run as a collect-demos expert (entry points `dapg` and `rlpd`, see
+dpr_data/maniskill/experts/policy.py for the interface) and its evaluation (`dpr-train eval --policy RUN`).
+
+The expert reads the simulator's state, whatever the recording env renders: image_size, shader and cameras
+are None / empty (it constrains none of them) and it acts in the control mode it was trained in.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from .envs import make_envs, state_obs
+from .evaluate import eval_seeds, run_eval
+from .networks import GaussianPolicy
+
+FAMILIES = {"dapg": ("dapg", "ppo"), "rlpd": ("rlpd", "sac")}  # the prefix a run loads under, by its --algo
+
+
+def resolve(path: Path, which: str = "best") -> Path:
+    """A checkpoint folder (policy.safetensors + config.json), or RUN/checkpoints/<which> (best falls back to last)."""
+    path = Path(path)
+    if (path / "policy.safetensors").is_file():
+        return path
+    for name in ((which, "last") if which == "best" else (which,)):
+        if (path / "checkpoints" / name / "policy.safetensors").is_file():
+            return (path / "checkpoints" / name).resolve()
+    raise ValueError(f"{path}: no dapg checkpoint (expected {path / 'checkpoints' / which / 'policy.safetensors'})")
+
+
+def load_state_policy(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[GaussianPolicy, dict]:
+    try:
+        cfg = json.loads((checkpoint / "config.json").read_text())
+        policy = GaussianPolicy(int(cfg["obs_dim"]), int(cfg["act_dim"]), int(cfg["hidden"]), bool(cfg["squash"]))
+        policy.load_state_dict(load_file(str(checkpoint / "policy.safetensors"), device="cpu"))
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as e:
+        raise ValueError(f"{checkpoint}: not a dapg checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+    return policy.to(device).eval(), cfg
+
+
+class StateExpert:
+    """Acts with a state policy: the recording env's state observation in, a (a,) action out."""
+
+    image_size = None
+    shader = None
+    cameras: list[str] = []
+    depth = False
+
+    def __init__(self, path: str | Path, family: str):
+        self.checkpoint = resolve(Path(path))
+        self.policy, cfg = load_state_policy(self.checkpoint)
+        if cfg.get("algo") not in FAMILIES[family]:
+            other = next(f for f, algos in FAMILIES.items() if cfg.get("algo") in algos) if any(
+                cfg.get("algo") in a for a in FAMILIES.values()) else None
+            raise ValueError(f"{self.checkpoint}: an {cfg.get('algo')} run" + (f"; load it as {other}:PATH" if other else ""))
+        self.task, self.control_mode, self.algo = cfg["task"], cfg["control_mode"], cfg["algo"]
+        self.obs_dim = int(cfg["obs_dim"])
+
+    def act(self, obs, env) -> np.ndarray:
+        s = state_obs(env)
+        if s.shape[-1] != self.obs_dim:
+            raise ValueError(f"{self.checkpoint}: trained on {self.obs_dim}-D states, the env gives {s.shape[-1]}-D")
+        with torch.no_grad():
+            return self.policy.act(torch.from_numpy(s).float()).numpy()[0]
+
+
+def load_dapg(path: str) -> StateExpert:
+    return StateExpert(path, "dapg")
+
+
+def load_rlpd(path: str) -> StateExpert:
+    return StateExpert(path, "rlpd")
+
+
+def evaluate_run(cmd) -> tuple[dict, Path]:
+    """`dpr-train eval --policy RUN` on a dapg run: state envs, seeds disjoint from the demos'."""
+    from ..devices import resolve_device
+
+    opts = cmd.evaluation
+    ckpt = resolve(Path(cmd.policy), cmd.checkpoint)
+    policy, cfg = load_state_policy(ckpt)
+    run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt
+    dataset = Path(cmd.demos) if cmd.demos else run_dir / "dataset"
+    seeds = eval_seeds(dataset, opts.episodes, opts.eval_seed)
+    horizon = opts.max_episode_steps or int(cfg["max_episode_steps"])
+    device = resolve_device(cmd.device) if opts.sim_backend == "physx_cuda" else torch.device("cpu")
+    n = opts.workers if opts.sim_backend == "physx_cpu" else opts.episodes
+    envs = make_envs(cfg["task"], cfg["control_mode"], horizon, n, opts.sim_backend, device)
+    try:
+        torch.set_num_threads(1)
+        res = run_eval(policy.to(device), envs, seeds, device, horizon, cmd.progress, desc=f"eval {cfg['task']}")
+    finally:
+        envs.close()
+    res.update(task=cfg["task"], checkpoint=str(ckpt), iteration=cfg.get("iteration"), algo=cfg["algo"],
+               eval_seed=opts.eval_seed, sim_backend=opts.sim_backend, workers=opts.workers)
+    out = Path(cmd.out) if cmd.out else run_dir / f"eval-{ckpt.name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1))
+    return res, out

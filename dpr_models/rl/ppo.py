@@ -1,0 +1,115 @@
+"""PPO with DAPG's demo term (dapg), or without it (ppo): the on-policy half of the experts.
+
+DAPG (Rajeswaran et al. 2018) adds to the policy-gradient objective the demos' log-likelihood, weighted
+lambda0 * lambda1^k at iteration k. mjrl takes NPG steps on that objective; here it is PPO's clipped surrogate
+plus the weighted demo negative log-likelihood, as ManiSkill2-Learn's DAPG does. That is the only thing DAPG adds:
+`update(..., demo_weight=0)` is plain PPO.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .networks import GaussianPolicy, ValueNet
+
+
+@dataclass
+class Batch:
+    obs: torch.Tensor      # (T, N, D)
+    actions: torch.Tensor  # (T, N, a) the sampled (unclipped) actions
+    logp: torch.Tensor     # (T, N)
+    values: torch.Tensor   # (T, N)
+    rewards: torch.Tensor  # (T, N), with gamma * V(final obs) added where an episode ended
+    dones: torch.Tensor    # (T, N) float: an episode ended at this step
+    next_value: torch.Tensor  # (N,) V of the observation after the last step
+
+
+def collect(policy: GaussianPolicy, value: ValueNet, envs, obs: torch.Tensor, steps: int, gamma: float, on_step=None):
+    """`steps` steps of every env; returns (Batch, the next observation). on_step(Step) sees every env step."""
+    cols = {k: [] for k in ("obs", "actions", "logp", "values", "rewards", "dones")}
+    for _ in range(steps):
+        with torch.no_grad():
+            d = policy.dist(obs)
+            a = d.sample()
+            v = value(policy.norm(obs))
+        envs.step_async(a.clamp(-1.0, 1.0))
+        st = envs.step_wait()
+        done = st.terminated | st.truncated
+        r = st.reward.clone()
+        if done.any():  # bootstrap every ended episode from its last state (ManiSkill's PPO, partial resets)
+            with torch.no_grad():
+                r[done] += gamma * value(policy.norm(st.final_obs[done]))
+        for k, x in (("obs", obs), ("actions", a), ("logp", d.log_prob(a).sum(-1)), ("values", v), ("rewards", r),
+                     ("dones", done.float())):
+            cols[k].append(x)
+        if on_step is not None:
+            on_step(st)
+        obs = st.obs
+    with torch.no_grad():
+        nv = value(policy.norm(obs))
+    return Batch(**{k: torch.stack(v) for k, v in cols.items()}, next_value=nv), obs
+
+
+def gae(b: Batch, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(advantages, returns), both (T, N); the chain is cut where an episode ended."""
+    T = b.rewards.shape[0]
+    adv = torch.zeros_like(b.rewards)
+    last = torch.zeros_like(b.next_value)
+    for t in reversed(range(T)):
+        nv = b.next_value if t == T - 1 else b.values[t + 1]
+        notdone = 1.0 - b.dones[t]
+        delta = b.rewards[t] + gamma * nv * notdone - b.values[t]
+        last = delta + gamma * lam * notdone * last
+        adv[t] = last
+    return adv, adv + b.values
+
+
+def update(policy: GaussianPolicy, value: ValueNet, opt: torch.optim.Optimizer, b: Batch, cfg, demo_weight: float,
+           demos=None, generator: torch.Generator | None = None) -> dict:
+    """PPO epochs over the batch; the demo term (weight demo_weight) on a demo minibatch beside each minibatch."""
+    adv, ret = gae(b, cfg.gamma, cfg.gae_lambda)
+    flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
+    obs, act, logp0, adv, ret = flat(b.obs), flat(b.actions), flat(b.logp), flat(adv), flat(ret)
+    n = len(obs)
+    mb = min(cfg.minibatch_size, n)
+    stats = {"pg_loss": 0.0, "value_loss": 0.0, "demo_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0}
+    count = 0
+    dev = obs.device
+    for _ in range(cfg.update_epochs):
+        perm = torch.randperm(n, generator=generator).to(dev)
+        kl_stop = False
+        for s in range(0, n - mb + 1, mb):
+            idx = perm[s:s + mb]
+            d = policy.dist(obs[idx])
+            logp = d.log_prob(act[idx]).sum(-1)
+            ratio = (logp - logp0[idx]).exp()
+            a = adv[idx]
+            a = (a - a.mean()) / (a.std() + 1e-8)
+            pg = torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
+            v_loss = 0.5 * (value(policy.norm(obs[idx])) - ret[idx]).pow(2).mean()
+            ent = d.entropy().sum(-1).mean()
+            loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
+            demo_loss = torch.zeros((), device=dev)
+            if demo_weight > 0 and demos is not None:
+                j = torch.randint(len(demos), (mb,), generator=generator).to(dev)
+                demo_loss = policy.demo_nll(demos.obs[j].to(dev), demos.actions[j].to(dev))
+                loss = loss + demo_weight * demo_loss
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], 0.5)
+            opt.step()
+            with torch.no_grad():
+                kl = ((ratio - 1) - (logp - logp0[idx])).mean().item()
+            for k, v in (("pg_loss", pg), ("value_loss", v_loss), ("demo_loss", demo_loss), ("entropy", ent)):
+                stats[k] += float(v)
+            stats["approx_kl"] += kl
+            count += 1
+            if cfg.target_kl and kl > cfg.target_kl:
+                kl_stop = True
+                break
+        if kl_stop:
+            break
+    return {k: v / max(1, count) for k, v in stats.items()}

@@ -1,0 +1,374 @@
+"""`dpr-train dapg`: a state expert from demos: BC warm start, then DAPG (PPO + decaying demo term) or RLPD
+(SAC with demos in every batch), evaluated on held-out seeds, checkpointed every iteration.
+
+    RUN/config.json          the resolved config (+ obs_dim, act_dim, control_mode, robot, demo counts)
+    RUN/metrics.csv, tb/     per iteration: env_steps, seconds, train return and success, success_rate (held-out,
+                             when evaluated), demo_weight, losses; iteration 0 is the BC warm start alone
+    RUN/evals/iter-NNNNNN.json  each evaluation; RUN/eval.json the best
+    RUN/demos.safetensors    the replayed demo transitions (a resume never replays again)
+    RUN/buffer/NNNNNN.safetensors  (rlpd, sac) each iteration's online transitions: the replay survives a resume
+    RUN/checkpoints/NNNNNN/  policy.safetensors (policy + observation normaliser: what the expert loads),
+                             config.json, training.safetensors, optimizers, rng, state.json; `last` and `best`
+                             are symlinks; `last` moves only once an iteration is whole
+    RUN/dataset/             the demos' manifest, stats and index (held-out seeds; the run outlives the shards)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import shutil
+import time
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from ..checkpoint import keep_dataset_metadata, link, prune_checkpoints, write_json_atomic
+from ..devices import resolve_device
+from . import ppo
+from .config import RESUMABLE, RLConfig
+from .demos import DemoTransitions, check_demos, replay_demos
+from .envs import ROBOT, make_envs
+from .evaluate import eval_seeds, run_eval
+from .networks import GaussianPolicy, ValueNet
+from .sac import FIELDS, SAC, Replay
+
+log = logging.getLogger(__name__)
+METRICS = ("iteration", "env_steps", "seconds", "episodes", "return", "train_success", "success_rate", "demo_weight",
+           "bc_loss", "pg_loss", "value_loss", "demo_loss", "entropy", "approx_kl", "critic_loss", "actor_loss", "alpha",
+           "env_steps_per_s")
+
+
+class NonFinite(ValueError):
+    pass
+
+
+def _opt_tensors(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
+    params = [p for g in opt.param_groups for p in g["params"]]
+    return {f"{i}.{k}": v.detach().contiguous().cpu() for i, p in enumerate(params)
+            for k, v in opt.state.get(p, {}).items() if isinstance(v, torch.Tensor)}
+
+
+def _load_opt(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]) -> None:
+    params = [p for g in opt.param_groups for p in g["params"]]
+    for key, v in tensors.items():
+        i, name = key.split(".", 1)
+        p = params[int(i)]
+        opt.state[p][name] = v.to(p.device) if name != "step" else v
+    for p in params:  # Adam's `step` must be a tensor for every parameter with state
+        if p in opt.state and "step" in opt.state[p]:
+            opt.state[p]["step"] = opt.state[p]["step"].float().cpu()
+
+
+def _cpu(sd: dict) -> dict:
+    return {k: v.detach().contiguous().cpu() for k, v in sd.items()}
+
+
+class Learner:
+    """The networks and optimizers of one algorithm, with their (de)serialisation."""
+
+    def __init__(self, cfg: RLConfig, obs_dim: int, act_dim: int, device: torch.device):
+        self.cfg = cfg
+        self.policy = GaussianPolicy(obs_dim, act_dim, cfg.hidden, squash=not cfg.on_policy,
+                                     init_log_std=cfg.init_log_std).to(device)
+        if cfg.on_policy:
+            self.value = ValueNet(obs_dim, cfg.hidden).to(device)
+            self.opt = torch.optim.Adam([*self.policy.parameters(), *self.value.parameters()], lr=cfg.lr, eps=1e-5)
+            self.sac = None
+        else:
+            self.sac = SAC(self.policy, obs_dim, act_dim, cfg)
+
+    def modules(self) -> dict[str, torch.nn.Module]:
+        return {"value": self.value} if self.sac is None else self.sac.modules()
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"opt": self.opt} if self.sac is None else self.sac.optimizers()
+
+    def training_tensors(self) -> dict[str, torch.Tensor]:
+        t = {f"{n}.{k}": v for n, m in self.modules().items() for k, v in _cpu(m.state_dict()).items()}
+        if self.sac is not None:
+            t["log_alpha"] = self.sac.log_alpha.detach().cpu().reshape(1)
+        for n, o in self.optimizers().items():
+            t.update({f"optim.{n}.{k}": v for k, v in _opt_tensors(o).items()})
+        return t
+
+    def load_training(self, t: dict[str, torch.Tensor], updates: int) -> None:
+        for n, m in self.modules().items():
+            m.load_state_dict({k[len(n) + 1:]: v for k, v in t.items() if k.startswith(f"{n}.")})
+        for n, o in self.optimizers().items():
+            _load_opt(o, {k[len(f"optim.{n}."):]: v for k, v in t.items() if k.startswith(f"optim.{n}.")})
+        if self.sac is not None:
+            with torch.no_grad():
+                self.sac.log_alpha.copy_(t["log_alpha"].reshape(()))
+            self.sac.updates = updates
+
+    def finite(self) -> bool:
+        ps = [*self.policy.parameters(), *self.policy.buffers(), *(p for m in self.modules().values() for p in m.parameters())]
+        return all(bool(torch.isfinite(p).all()) for p in ps)
+
+
+def bc_warm_start(policy: GaussianPolicy, demos: DemoTransitions, cfg: RLConfig, device: torch.device,
+                  gen: torch.Generator) -> float:
+    """Fit the policy to the demos' actions (maximum likelihood; PPO's state-independent std is left as
+    initialised, so exploration starts where RL expects it). Returns the last epoch's loss."""
+    params = [p for n, p in policy.named_parameters() if n != "log_std"]
+    opt = torch.optim.Adam(params, lr=1e-3)
+    obs, act = demos.obs.to(device), demos.actions.to(device)
+    n, bs = len(obs), min(cfg.bc_batch_size, len(obs))
+    loss_v = float("nan")
+    for _ in tqdm(range(cfg.bc_epochs), desc="bc warm start", unit="epoch", disable=not cfg.progress,
+                  dynamic_ncols=True, leave=False):
+        perm = torch.randperm(n, generator=gen).to(device)
+        total = 0.0
+        for s in range(0, n, bs):
+            idx = perm[s:s + bs]
+            loss = policy.demo_nll(obs[idx], act[idx]) if policy.squash else \
+                (policy.dist(obs[idx]).mean - act[idx]).pow(2).sum(-1).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        loss_v = total / n
+    return loss_v
+
+
+def _check_resume(saved: dict, now: dict, where: Path) -> None:
+    changed = [k for k in now if k not in RESUMABLE and k in saved and _norm(saved[k], k) != _norm(now[k], k)]
+    if changed:
+        flags = ", ".join("--" + k.replace("_", "-") for k in changed)
+        raise ValueError(f"{where}: --resume with changed options ({flags}); rerun with the run's options or choose "
+                         "another --out")
+
+
+def _norm(v, key: str):
+    if key in ("demos", "out") and isinstance(v, str) and "://" not in v:
+        return str(Path(v).resolve())
+    return v
+
+
+def _save(ckpts: Path, name: str, learner: Learner, config: dict, state: dict, gen: torch.Generator) -> Path:
+    d = ckpts / name
+    tmp = ckpts / f".{name}.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    save_file(_cpu(learner.policy.state_dict()), str(tmp / "policy.safetensors"))
+    save_file(learner.training_tensors(), str(tmp / "training.safetensors"))
+    save_file({"torch": torch.get_rng_state(), "sampler": gen.get_state()}, str(tmp / "rng.safetensors"))
+    (tmp / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
+    (tmp / "state.json").write_text(json.dumps(state, indent=1, sort_keys=True))
+    shutil.rmtree(d, ignore_errors=True)
+    os.replace(tmp, d)
+    return d
+
+
+def _row(**kw) -> dict:
+    return {k: ("" if kw.get(k) is None else kw.get(k)) for k in METRICS}
+
+
+def train(cfg: RLConfig) -> dict:
+    """Run (or resume) training; returns the last metrics row (with `best`)."""
+    device = resolve_device(cfg.device)
+    if cfg.sim_backend == "physx_cuda" and device.type != "cuda":
+        raise ValueError("--sim-backend physx_cuda trains on the GPU: pass --device cuda (or auto on a CUDA machine)")
+    out, ckpts = Path(cfg.out), Path(cfg.out) / "checkpoints"
+    control_mode = check_demos(Path(cfg.demos), cfg.task, cfg.control_mode)
+    if cfg.resume:
+        if not (ckpts / "last").exists():
+            raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
+        saved = json.loads((ckpts / "last" / "config.json").read_text())
+        _check_resume(saved, {**cfg.to_json(), "control_mode": control_mode}, out)
+        state = json.loads((ckpts / "last" / "state.json").read_text())
+    elif (ckpts / "last").exists() or (out.exists() and any(out.iterdir())):
+        raise ValueError(f"{out}: not empty; pass --resume to continue a run or choose another --out")
+    else:
+        state = None
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    keep_dataset_metadata(Path(cfg.demos), out / "dataset")
+    demo_file = out / "demos.safetensors"
+    demos = DemoTransitions.load(demo_file) if demo_file.exists() else replay_demos(Path(cfg.demos), cfg.task,
+                                                                                   control_mode, cfg.progress)
+    if not demo_file.exists():
+        demos.save(demo_file)
+    envs = make_envs(cfg.task, control_mode, cfg.max_episode_steps, cfg.envs, cfg.sim_backend, device)
+    eval_envs = None
+    try:
+        if envs.obs_dim != demos.obs.shape[1] or envs.act_dim != demos.actions.shape[1]:
+            raise ValueError(f"{cfg.demos}: demo states/actions are {demos.obs.shape[1]}/{demos.actions.shape[1]}-D, the "
+                             f"env's {envs.obs_dim}/{envs.act_dim}-D")
+        config = {**cfg.to_json(), "control_mode": control_mode, "robot": ROBOT, "obs_dim": envs.obs_dim,
+                  "act_dim": envs.act_dim, "squash": not cfg.on_policy, "demo_trajectories": demos.trajectories,
+                  "demo_transitions": len(demos), "kind": "dpr-rl-expert"}
+        (out / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
+        learner = Learner(cfg, envs.obs_dim, envs.act_dim, device)
+        replay = None if cfg.on_policy else Replay(cfg.buffer_size, envs.obs_dim, envs.act_dim)
+        buf_dir = out / "buffer"
+        if state is not None:
+            last = (ckpts / "last").resolve()
+            learner.policy.load_state_dict(load_file(str(last / "policy.safetensors")))
+            learner.load_training(load_file(str(last / "training.safetensors")), state.get("updates", 0))
+            rng = load_file(str(last / "rng.safetensors"))
+            torch.set_rng_state(rng["torch"])
+            gen.set_state(rng["sampler"])
+            if replay is not None and buf_dir.is_dir():
+                for f in sorted(buf_dir.glob("*.safetensors")):
+                    if int(f.stem) > state["iteration"]:
+                        f.unlink()  # the killed iteration's transitions: redone
+                    else:
+                        replay.add(**load_file(str(f)))
+        seeds = eval_seeds(out / "dataset", cfg.eval_episodes)
+        from torch.utils.tensorboard import SummaryWriter
+
+        tb = SummaryWriter(str(out / "tb"))
+        kept = []
+        if state is not None and (out / "metrics.csv").exists():
+            kept = [r for r in csv.DictReader(open(out / "metrics.csv")) if int(r["iteration"]) <= state["iteration"]]
+        metrics_file = open(out / "metrics.csv", "w", newline="")
+        writer = csv.DictWriter(metrics_file, METRICS)
+        writer.writeheader()
+        writer.writerows(kept)
+        metrics_file.flush()
+
+        def evaluate(k: int) -> dict:
+            nonlocal eval_envs
+            if eval_envs is None:
+                n = cfg.eval_workers if cfg.sim_backend == "physx_cpu" else cfg.eval_episodes
+                eval_envs = make_envs(cfg.task, control_mode, cfg.max_episode_steps, n, cfg.sim_backend, device)
+            res = run_eval(learner.policy, eval_envs, seeds, device, cfg.max_episode_steps, cfg.progress)
+            res.update(task=cfg.task, iteration=k, algo=cfg.algo)
+            (out / "evals").mkdir(exist_ok=True)
+            write_json_atomic(out / "evals" / f"iter-{k:06d}.json", res)
+            return res
+
+        def finish(k: int, row: dict, st: dict, last: bool) -> dict:
+            """Evaluate (if due), checkpoint, log; `last` moves to k only when all of it is written."""
+            name = f"{k:06d}"
+            if not learner.finite():
+                raise NonFinite(f"iteration {k}: a network weight became non-finite; stopped, {ckpts / 'last'} is intact")
+            if cfg.evaluates(k, last):
+                res = evaluate(k)
+                row["success_rate"] = res["success_rate"]
+                if st["best"] is None or res["success_rate"] > st["best"]["success_rate"]:
+                    st["best"] = {"iteration": k, "checkpoint": name, "success_rate": res["success_rate"],
+                                  "env_steps": st["env_steps"]}
+                    write_json_atomic(out / "eval.json", res)
+            _save(ckpts, name, learner, {**config, "iteration": k}, st, gen)
+            if st["best"] is not None and st["best"]["checkpoint"] == name:
+                link(ckpts, "best", name)
+            writer.writerow(_row(**row))
+            metrics_file.flush()
+            for key, v in row.items():
+                if key != "iteration" and isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)):
+                    tb.add_scalar(f"rl/{key}", v, st["env_steps"])
+            link(ckpts, "last", name)
+            prune_checkpoints(ckpts, cfg.keep_checkpoints, linked=("last", "best"))
+            return row
+
+        t_start = time.perf_counter()
+        if state is None:  # iteration 0: the BC warm start alone (the cheapest end-to-end check)
+            if cfg.warm_start or not cfg.online_norm:
+                learner.policy.norm.update(demos.obs.to(device))  # the statistics the warm start is fitted under
+            bc = bc_warm_start(learner.policy, demos, cfg, device, gen) if cfg.warm_start else None
+            state = {"iteration": 0, "env_steps": 0, "seconds": time.perf_counter() - t_start, "best": None, "updates": 0,
+                     "episodes": 0}
+            row = finish(0, {"iteration": 0, "env_steps": 0, "seconds": state["seconds"], "bc_loss": bc,
+                             "demo_weight": cfg.demo_weight_at(0)}, state, last=False)
+            log.info("bc warm start: %s", row)
+        t_base = time.perf_counter() - state["seconds"]
+        obs = envs.reset([int(torch.randint(2**31 - 1, (1,), generator=gen)) + i for i in range(envs.num_envs)])
+        per_env = max(1, cfg.steps_per_iteration // envs.num_envs)
+        bar = tqdm(total=cfg.total_env_steps, initial=min(state["env_steps"], cfg.total_env_steps), unit="step",
+                   desc=f"{cfg.algo} {cfg.task}", disable=not cfg.progress, dynamic_ncols=True)
+        row: dict = {}
+        pending = 0.0
+        running_ret = torch.zeros(envs.num_envs, dtype=torch.float64)  # returns of the episodes in progress
+        while state["env_steps"] < cfg.total_env_steps:
+            k = state["iteration"] + 1
+            w = cfg.demo_weight_at(k)
+            t_it = time.perf_counter()
+            ep_returns, ep_success = [], []
+
+            def on_step(st):
+                if not torch.isfinite(st.obs).all() or not torch.isfinite(st.reward).all():
+                    raise NonFinite(f"iteration {k}: the env returned a non-finite observation or reward; stopped, "
+                                    f"{ckpts / 'last'} is intact")
+                running_ret.add_(st.reward.cpu().double())
+                done = (st.terminated | st.truncated).cpu()
+                for i in torch.nonzero(done).flatten().tolist():
+                    ep_returns.append(float(running_ret[i]))
+                    ep_success.append(bool(st.success[i]))
+                    running_ret[i] = 0.0
+
+            stats: dict = {}
+            if cfg.on_policy:
+                batch, obs = ppo.collect(learner.policy, learner.value, envs, obs, per_env, cfg.gamma, on_step)
+                stats = ppo.update(learner.policy, learner.value, learner.opt, batch, cfg, w, demos, gen)
+                # after the update: its ratios compare log-probabilities under the normaliser of the rollout
+                if cfg.online_norm:
+                    learner.policy.norm.update(batch.obs.reshape(-1, batch.obs.shape[-1]))
+            else:
+                chunk = {f: [] for f in FIELDS}
+                sums: dict = {}
+                n_upd = 0
+                for _ in range(per_env):
+                    with torch.no_grad():
+                        a, _ = learner.policy.sample_squashed(obs)
+                    envs.step_async(a)
+                    if replay.size >= cfg.learning_starts:
+                        pending += envs.num_envs * cfg.updates_per_step
+                        while pending >= 1.0:
+                            half = cfg.batch_size // 2 if cfg.uses_demo_batches else 0
+                            b = replay.sample(cfg.batch_size - half, gen)
+                            demo_b = None
+                            if half or w > 0:
+                                j = torch.randint(len(demos), (max(half, cfg.batch_size // 2),), generator=gen)
+                                demo_b = {f: getattr(demos, f)[j] for f in FIELDS}
+                            if half:
+                                b = {f: torch.cat([b[f], demo_b[f][:half]]) for f in FIELDS}
+                            s = learner.sac.update(b, demo_b, w)
+                            for key, v in s.items():
+                                sums[key] = sums.get(key, 0.0) + v
+                            n_upd += 1
+                            pending -= 1.0
+                    st = envs.step_wait()
+                    on_step(st)
+                    for f, v in (("obs", obs), ("actions", a), ("rewards", st.reward), ("next_obs", st.final_obs),
+                                 ("terminated", st.terminated)):
+                        chunk[f].append(v.detach().cpu())
+                    replay.add(obs=obs, actions=a, rewards=st.reward, next_obs=st.final_obs, terminated=st.terminated)
+                    obs = st.obs
+                chunk = {f: torch.cat(v) for f, v in chunk.items()}
+                if cfg.online_norm:
+                    learner.policy.norm.update(chunk["obs"].to(device))
+                buf_dir.mkdir(exist_ok=True)
+                save_file({f: v.contiguous() for f, v in chunk.items()}, str(buf_dir / f".{k:06d}.tmp"))
+                os.replace(buf_dir / f".{k:06d}.tmp", buf_dir / f"{k:06d}.safetensors")
+                stats = {key: v / max(1, n_upd) for key, v in sums.items()}
+                state["updates"] = learner.sac.updates
+            steps = per_env * envs.num_envs
+            state["iteration"], state["env_steps"] = k, state["env_steps"] + steps
+            state["episodes"] = state.get("episodes", 0) + len(ep_returns)
+            state["seconds"] = time.perf_counter() - t_base
+            row = {"iteration": k, "env_steps": state["env_steps"], "seconds": round(state["seconds"], 2),
+                   "episodes": len(ep_returns), "demo_weight": w,
+                   "return": sum(ep_returns) / len(ep_returns) if ep_returns else None,
+                   "train_success": sum(ep_success) / len(ep_success) if ep_success else None,
+                   "env_steps_per_s": steps / (time.perf_counter() - t_it), **stats}
+            finish(k, row, state, last=state["env_steps"] >= cfg.total_env_steps)
+            bar.update(steps)
+            bar.set_postfix(it=k, train_success=f"{row['train_success'] or 0:.0%}",
+                            best=f"{(state['best'] or {}).get('success_rate', 0):.0%}")
+        bar.close()
+        metrics_file.close()
+        tb.close()
+        return {**row, "best": state["best"], "iteration": state["iteration"], "env_steps": state["env_steps"]}
+    finally:
+        envs.close()
+        if eval_envs is not None:
+            eval_envs.close()

@@ -1,0 +1,189 @@
+"""dpr-train dapg on the real simulator: demo replay, the BC warm start, DAPG / RLPD iterations on 2 CPU env
+processes, resume after a kill, evaluation of the run, and the bad input it refuses."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from dpr_models.cli import main
+
+TINY = ["--steps-per-iteration", "100", "--bc-epochs", "3", "--eval-episodes", "2", "--eval-every", "1",
+        "--minibatch-size", "50", "--update-epochs", "2", "--max-episode-steps", "20", "--no-progress"]
+
+
+def rows(run: Path) -> list[dict]:
+    return list(csv.DictReader(open(run / "metrics.csv")))
+
+
+@pytest.fixture(scope="module")
+def dapg_run(ms3_demos, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("dapg") / "run"
+    assert main(["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out), "--workers", "2",
+                 "--total-env-steps", "200", *TINY]) == 0
+    return out
+
+
+def test_replayed_demos_are_real_states_of_successful_trajectories(dapg_run, ms3_demos):
+    from dpr_data.loaders import demo_trajectories
+    from dpr_models.rl.demos import DemoTransitions
+
+    demos = DemoTransitions.load(dapg_run / "demos.safetensors")
+    train = demo_trajectories(ms3_demos, "train")
+    assert demos.replayed == len(train.trajectories) and demos.trajectories >= 1
+    assert demos.obs.shape[1] == 42 and demos.actions.shape[1] == 7 and len(demos) <= train.steps
+    # each replay ends at its success, and consecutive transitions chain (next_obs of one is obs of the next)
+    assert int(demos.terminated.sum()) == demos.trajectories
+    ends = set(torch.nonzero(demos.terminated).flatten().tolist())
+    for i in range(len(demos) - 1):
+        if i not in ends:
+            torch.testing.assert_close(demos.next_obs[i], demos.obs[i + 1])
+    assert float(demos.obs.std(0).max()) > 0.01  # the arm and the cube move
+
+
+def test_warm_start_then_iterations_with_a_decaying_demo_term(dapg_run):
+    r = rows(dapg_run)
+    assert [int(x["iteration"]) for x in r] == [0, 1, 2]
+    assert [int(x["env_steps"]) for x in r] == [0, 100, 200]
+    assert r[0]["bc_loss"] != "" and r[0]["success_rate"] != ""  # the BC-only success rate, before any RL
+    w = [float(x["demo_weight"]) for x in r]
+    np.testing.assert_allclose(w, [0.1 * 0.95 ** k for k in range(3)], rtol=1e-6)
+    for x in r[1:]:
+        assert float(x["demo_loss"]) != 0 and x["pg_loss"] != "" and x["success_rate"] != ""
+    cfg = json.loads((dapg_run / "config.json").read_text())
+    assert (cfg["algo"], cfg["control_mode"], cfg["obs_dim"], cfg["act_dim"]) == ("dapg", "pd_ee_delta_pose", 42, 7)
+    # a gradient step changed the policy, and the normaliser moved with the rollouts
+    ck = dapg_run / "checkpoints"
+    first = load_file(str(ck / "best" / "policy.safetensors")) if os.readlink(ck / "best") == "000000" else None
+    last = load_file(str(ck / "last" / "policy.safetensors"))
+    assert os.readlink(ck / "last") == "000002"
+    if first is not None:
+        assert any(not torch.equal(first[k], last[k]) for k in first)
+    assert {"norm.mean", "norm.var", "log_std"} <= set(last)
+    assert sorted(p.name for p in (dapg_run / "evals").iterdir()) == [f"iter-{k:06d}.json" for k in range(3)]
+
+
+def test_eval_command_on_a_dapg_run_uses_held_out_seeds(dapg_run, ms3_demos):
+    assert main(["eval", "--policy", str(dapg_run), "--episodes", "3", "--max-episode-steps", "5", "--no-progress"]) == 0
+    res = json.loads((dapg_run / "eval-000000.json").read_text()) if (dapg_run / "eval-000000.json").exists() else \
+        json.loads(next(dapg_run.glob("eval-0*.json")).read_text())
+    assert res["episodes"] == 3 and res["task"] == "PickCube-v1" and res["algo"] == "dapg"
+    import pyarrow.parquet as pq
+
+    demo_seeds = set(pq.read_table(ms3_demos / "index.parquet").column("seed").to_pylist())
+    assert not demo_seeds & set(res["seeds"])
+    assert all(e["steps"] <= 5 for e in res["per_episode"])
+
+
+def test_rlpd_mixes_demos_and_resumes_its_replay(ms3_demos, tmp_path):
+    out = tmp_path / "rlpd"
+    args = ["dapg", "--algo", "rlpd", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out),
+            "--workers", "1", "--learning-starts", "50", "--critic-warmup", "10", "--batch-size", "32", *TINY]
+    assert main([*args, "--total-env-steps", "200"]) == 0
+    r = rows(out)
+    assert [int(x["env_steps"]) for x in r] == [0, 100, 200]
+    assert float(r[2]["critic_loss"]) > 0 and r[2]["actor_loss"] != "" and float(r[2]["alpha"]) > 0
+    assert sorted(p.name for p in (out / "buffer").iterdir()) == ["000001.safetensors", "000002.safetensors"]
+    assert main([*args, "--total-env-steps", "300", "--resume"]) == 0  # a longer budget is not a changed option
+    assert [int(x["iteration"]) for x in rows(out)] == [0, 1, 2, 3]
+    state = json.loads((out / "checkpoints" / "last" / "state.json").read_text())
+    assert state["updates"] == int(round((300 - 50) * 0.5))  # updates continued from the saved count
+
+
+def test_kill_mid_run_then_resume_matches_an_uninterrupted_run(ms3_demos, tmp_path):
+    common = ["--task", "PickCube-v1", "--demos", str(ms3_demos), "--workers", "2", "--total-env-steps", "400", *TINY]
+    full = tmp_path / "full"
+    assert main(["dapg", "--out", str(full), *common]) == 0
+    killed = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "dpr_models.cli", "dapg", "--out", str(killed), *common]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    last = killed / "checkpoints" / "last"
+    deadline = time.time() + 240
+    while time.time() < deadline and not (last.is_symlink() and os.readlink(last) >= "000002"):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # the trainer and its env processes, mid-run
+    proc.wait()
+    assert last.is_symlink(), "the run never reached iteration 2"
+    assert main(["dapg", "--out", str(killed), *common, "--resume"]) == 0
+    a, b = rows(full), rows(killed)
+    assert [(x["iteration"], x["env_steps"]) for x in a] == [(x["iteration"], x["env_steps"]) for x in b]
+    assert os.readlink(killed / "checkpoints" / "last") == os.readlink(full / "checkpoints" / "last") == "000004"
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--task", "StackCube-v1"], "demos of PickCube-v1, not --task StackCube-v1"),
+    (["--control-mode", "pd_joint_delta_pos"], "recorded in pd_ee_delta_pose, not --control-mode pd_joint_delta_pos"),
+    (["--sim-backend", "physx_cuda", "--device", "cpu"], "physx_cuda"),
+])
+def test_bad_input_is_one_line_and_creates_nothing(ms3_demos, tmp_path, capsys, extra, message):
+    if "physx_cuda" in extra and torch.cuda.is_available():
+        pytest.skip("a CUDA machine accepts physx_cuda")
+    args = {"--task": "PickCube-v1", "--demos": str(ms3_demos), "--out": str(tmp_path / "run")}
+    for i in range(0, len(extra), 2):
+        args[extra[i]] = extra[i + 1]
+    assert main(["dapg", *[x for kv in args.items() for x in kv], "--no-progress"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--num-envs", "4"], "one env per process on physx_cpu"),
+    (["--gamma", "1.5"], "--gamma must be in (0, 1]"),
+    (["--workers", "0"], "--workers must be >= 1"),
+])
+def test_bad_options_are_refused_while_parsing(ms3_demos, tmp_path, capsys, extra, message):
+    with pytest.raises(SystemExit) as e:  # tyro's one boxed message, exit 2
+        main(["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(tmp_path / "run"), *extra])
+    assert e.value.code == 2
+    assert message in " ".join(capsys.readouterr().err.split())
+    assert not (tmp_path / "run").exists()
+
+
+def test_wrong_kind_of_build_and_a_run_folder_in_use_are_refused(dapg_run, sample_source, tmp_path, capsys):
+    from dpr_data.scannet.build import build_scannet
+    from dpr_data.scannet.config import BuildScanNetConfig
+
+    scannet = tmp_path / "scannet"
+    build_scannet(BuildScanNetConfig(source=sample_source, out=scannet, progress=False))
+    assert main(["dapg", "--task", "PickCube-v1", "--demos", str(scannet), "--out", str(tmp_path / "r")]) != 0
+    assert "not ManiSkill demos" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+    demos = json.loads((dapg_run / "config.json").read_text())["demos"]
+    assert main(["dapg", "--task", "PickCube-v1", "--demos", demos, "--out", str(dapg_run)]) != 0
+    assert "pass --resume" in capsys.readouterr().err
+    assert main(["dapg", "--task", "PickCube-v1", "--demos", demos, "--out", str(dapg_run), "--resume", "--workers", "2",
+                 "--total-env-steps", "200", *TINY, "--hidden", "64"]) != 0
+    assert "changed options (--hidden)" in capsys.readouterr().err
+
+
+def test_non_finite_weights_stop_the_run_with_the_last_checkpoint_intact(ms3_demos, tmp_path, capsys):
+    from safetensors.torch import save_file
+
+    out = tmp_path / "nan"
+    common = ["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out), "--workers", "1", *TINY]
+    assert main([*common, "--total-env-steps", "100"]) == 0
+    before = (out / "checkpoints" / "last").resolve()
+    # a value network gone NaN (as a diverging run's would): the next update poisons the policy
+    t = load_file(str(before / "training.safetensors"))
+    key = next(k for k in t if k.startswith("value.") and k.endswith("bias"))
+    t[key] = torch.full_like(t[key], float("nan"))
+    save_file(t, str(before / "training.safetensors"))
+    snapshot = {p.name: p.read_bytes() for p in before.iterdir()}
+    assert main([*common, "--total-env-steps", "200", "--resume"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "iteration 2" in err[0] and "non-finite" in err[0] and "intact" in err[0], err
+    assert (out / "checkpoints" / "last").resolve() == before
+    assert {p.name: p.read_bytes() for p in before.iterdir()} == snapshot
+    assert [int(r["iteration"]) for r in rows(out)] == [0, 1]
