@@ -38,8 +38,9 @@ class CollectDemosConfig:
     out: Path
     """Output folder; the task's shards go to OUT/<task>/."""
     expert: str = "motion-planning"
-    """motion-planning (ManiSkill's own Panda solutions) or policy:PATH (a dpr-train bc run or checkpoint, rolled
-    out in the env; see experts/policy.py)."""
+    """motion-planning (ManiSkill's own Panda solutions), policy:PATH (a dpr-train bc run or checkpoint), dapg:RUN or
+    rlpd:RUN (a dpr-train dapg state expert), or any NAME:PATH registered under the dpr.experts entry points; a
+    saved policy is rolled out in the recording env (see experts/policy.py)."""
     num_trajectories: int = 10
     """Successful trajectories to keep."""
     control_mode: str = "pd_ee_delta_pose"
@@ -56,7 +57,7 @@ class CollectDemosConfig:
     seed: int = 0
     """Seeds the attempts' episode seeds and the 8/1/1 split."""
     max_attempts: int = 0
-    """Give up after this many attempts (0: 2 * N + 10)."""
+    """Give up after this many attempts (0: 2 * N + 10 for the planner, 3 * N for a saved policy)."""
     workers: int = 1
     """Env processes (ManiSkill on CPU runs one env per process)."""
     shard_max_samples: int = 2000
@@ -69,8 +70,13 @@ class CollectDemosConfig:
     """Show a progress bar (trajectories/s, success rate)."""
 
     def __post_init__(self) -> None:
-        if self.expert != "motion-planning" and not (self.expert.startswith("policy:") and len(self.expert) > 7):
-            raise ConfigError(f"--expert {self.expert!r}: choose motion-planning or policy:PATH")
+        if self.expert != "motion-planning":
+            from .experts.policy import expert_names
+
+            name, sep, path = self.expert.partition(":")
+            if not sep or not path or name not in expert_names():
+                raise ConfigError(f"--expert {self.expert!r}: choose motion-planning or NAME:PATH with NAME one of "
+                                  f"{', '.join(expert_names()) or '(none registered: reinstall dpr)'}")
         for name in ("num_trajectories", "image_size", "max_episode_steps", "workers", "shard_max_samples",
                      "shard_max_bytes"):
             if getattr(self, name) < 1:
@@ -78,11 +84,18 @@ class CollectDemosConfig:
 
     @property
     def policy_path(self) -> str | None:
-        return self.expert[len("policy:"):] if self.expert.startswith("policy:") else None
+        """PATH of a saved-policy expert NAME:PATH (None for the planner)."""
+        return None if self.expert == "motion-planning" else self.expert.partition(":")[2]
+
+    @property
+    def expert_name(self) -> str:
+        return self.expert.partition(":")[0]
 
     @property
     def attempts_cap(self) -> int:
-        return self.max_attempts or 2 * self.num_trajectories + 10
+        if self.max_attempts:
+            return self.max_attempts
+        return 3 * self.num_trajectories if self.policy_path is not None else 2 * self.num_trajectories + 10
 
     def output_config(self) -> dict:
         d = asdict(self)
@@ -126,7 +139,7 @@ def _build_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None
         env = make_env(cfg.task, robot_uids=ROBOT, max_episode_steps=cfg.max_episode_steps,
                        obs_mode="rgbd" if cfg.depth else "rgb", control_mode=cfg.control_mode,
                        sensor_configs=dict(width=cfg.image_size, height=cfg.image_size, shader_pack=cfg.shader))
-        _ENVS = (load_expert(cfg.policy_path), StepRecorder(env, GOALS.get(cfg.task)))
+        _ENVS = (load_expert(cfg.policy_path, cfg.expert_name), StepRecorder(env, GOALS.get(cfg.task)))
         return
     from .experts.motion_planning import ActionRecorder
     from .rollout import RenderEnvs
@@ -194,7 +207,7 @@ def collect_demos(cfg: CollectDemosConfig) -> Manifest:
     if cfg.policy_path is not None:
         from .experts.policy import check_compatible, load_expert
 
-        check_compatible(load_expert(cfg.policy_path), cfg.task, cfg.control_mode, cfg.image_size, cfg.depth,
+        check_compatible(load_expert(cfg.policy_path, cfg.expert_name), cfg.task, cfg.control_mode, cfg.image_size, cfg.depth,
                          cfg.shader, cfg.expert)
     else:
         from .experts.motion_planning import solutions

@@ -1,16 +1,17 @@
-"""A saved policy as an expert (`collect-demos --expert policy:PATH`), through a small plugin interface.
+"""A saved policy as an expert (`collect-demos --expert NAME:PATH`), through a small plugin interface.
 
 dpr_data never imports model code. A package that can act as an expert registers a loader under the entry
-point group `dpr.experts` (dpr itself: `policy = "dpr_models.bc.expert:load_expert"` in pyproject.toml);
-`load_expert(path)` returns an object with
+point group `dpr.experts` (dpr itself, in pyproject.toml: `policy` for BC runs, `dapg` and `rlpd` for the
+state experts of `dpr-train dapg`); `--expert NAME:PATH` calls loader NAME with PATH, which returns an object with
 
     task: str                the task it was trained on
     control_mode: str        the action space it acts in (the recording env is made in it)
-    image_size: int          side of the camera images it was trained on
-    shader: str              the camera shader pack of its training images
-    cameras: list[str]       the views it reads (a subset of the env's)
+    image_size: int | None   side of the camera images it was trained on (None: it reads no images)
+    shader: str | None       the camera shader pack of its training images (None: any)
+    cameras: list[str]       the views it reads (a subset of the env's; empty for a state expert)
     depth: bool              whether it reads depth (the recording env then renders rgbd)
-    act(obs, env) -> (a,)    one action from the env's raw (batched) observation
+    act(obs, env) -> (a,)    one action from the env's raw (batched) observation (a state expert reads the
+                             simulator's state from `env` instead)
 
 The rollout runs in the recording env itself, so images, proprioception and actions all come from the one
 pass that produced them; it ends at the first success or at --max-episode-steps.
@@ -41,16 +42,21 @@ class PolicyExpert(Protocol):
     def act(self, obs, env) -> np.ndarray: ...
 
 
+def expert_names() -> list[str]:
+    """The loaders registered under the dpr.experts entry points."""
+    return sorted({ep.name for ep in entry_points(group=GROUP)})
+
+
 def load_expert(path: str | Path, name: str = "policy") -> PolicyExpert:
     """The expert saved at `path`, loaded by the `dpr.experts` entry point `name`."""
     found = [ep for ep in entry_points(group=GROUP) if ep.name == name]
     if not found:
-        raise ConfigError(f"--expert policy:{path}: no '{name}' loader registered under the '{GROUP}' entry points "
+        raise ConfigError(f"--expert {name}:{path}: no '{name}' loader registered under the '{GROUP}' entry points "
                           "(reinstall dpr: `make setup`)")
     try:
         return found[0].load()(str(path))
     except (ValueError, OSError, KeyError) as e:  # no checkpoint there, unreadable weights, a foreign config
-        raise ConfigError(f"--expert policy:{path}: {e}") from None
+        raise ConfigError(f"--expert {name}:{path}: {e}") from None
 
 
 def check_compatible(expert: PolicyExpert, task: str, control_mode: str, image_size: int, depth: bool, shader: str,
@@ -58,12 +64,12 @@ def check_compatible(expert: PolicyExpert, task: str, control_mode: str, image_s
     """The recording settings must be those the policy was trained with (one line naming the flag otherwise)."""
     if expert.task != task:
         raise ConfigError(f"{where}: the policy was trained on {expert.task}, not {task}")
-    if expert.shader != shader:
+    if expert.shader is not None and expert.shader != shader:
         raise ConfigError(f"{where}: the policy's images were rendered with the {expert.shader!r} shader; pass "
                           f"--shader {expert.shader}")
     if expert.control_mode != control_mode:
         raise ConfigError(f"{where}: the policy acts in {expert.control_mode}; pass --control-mode {expert.control_mode}")
-    if expert.image_size != image_size:
+    if expert.image_size is not None and expert.image_size != image_size:
         raise ConfigError(f"{where}: the policy was trained on {expert.image_size} px images; pass --image-size "
                           f"{expert.image_size}")
     if expert.depth and not depth:

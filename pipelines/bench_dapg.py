@@ -1,0 +1,116 @@
+"""Benchmark of the experts on one task: BC only, RL from scratch and demo-augmented RL, the same demos, seeds
+and budget; success rate on held-out seeds against env steps and wall time.
+
+    python pipelines/bench_dapg.py [--task PickCube-v1] [--demos DIR] [--trajectories 100] [--budget 1000000]
+                                   [--algos dapg ppo rlpd sac] [--work bench_out/dapg] [--workers 2]
+
+Demos: --demos, else --trajectories motion-planned demos collected into WORK/demos (split 8/1/1: 80 train).
+Each algorithm is one `dpr-train dapg --algo A` run in WORK/<algo> (rerunning resumes each to the budget, so
+the benchmark can span sessions); BC only is the dapg run's iteration 0 (its warm start, evaluated before
+any RL). Prints one row per algorithm and writes WORK/curves.png (success rate against env steps and hours).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+TARGET = 0.9
+
+
+def curve(run: Path) -> list[dict]:
+    if not (run / "metrics.csv").exists():
+        return []
+    return [r for r in csv.DictReader(open(run / "metrics.csv")) if r["success_rate"] != ""]
+
+
+def summary(name: str, rows: list[dict]) -> dict:
+    if not rows:
+        return {"approach": name, "evals": 0}
+    best = max(rows, key=lambda r: (float(r["success_rate"]), -int(r["env_steps"])))
+    hit = next((r for r in rows if float(r["success_rate"]) >= TARGET), None)
+    return {"approach": name, "evals": len(rows), "best": float(best["success_rate"]),
+            "best_steps": int(best["env_steps"]), "best_hours": float(best["seconds"]) / 3600,
+            "target_steps": int(hit["env_steps"]) if hit else None,
+            "last_steps": int(rows[-1]["env_steps"]), "last_hours": float(rows[-1]["seconds"]) / 3600}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--task", default="PickCube-v1")
+    ap.add_argument("--demos", type=Path, help="a demos task folder (default: collect --trajectories into WORK/demos)")
+    ap.add_argument("--trajectories", type=int, default=100)
+    ap.add_argument("--budget", type=int, default=1_000_000, help="env steps per RL run")
+    ap.add_argument("--algos", nargs="+", default=["dapg", "ppo", "rlpd", "sac"])
+    ap.add_argument("--workers", type=int, default=2, help="env processes of the on-policy runs (off-policy: 1)")
+    ap.add_argument("--eval-episodes", type=int, default=100)
+    ap.add_argument("--max-episode-steps", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--work", type=Path, default=Path("bench_out/dapg"))
+    ap.add_argument("--report-only", action="store_true", help="print and plot the runs as they are")
+    a = ap.parse_args()
+    a.work.mkdir(parents=True, exist_ok=True)
+    demos = a.demos
+    if demos is None:
+        demos = a.work / "demos" / a.task
+        if not (demos / "manifest.json").exists() and not a.report_only:
+            subprocess.run([sys.executable, "-m", "dpr_data.cli", "collect-demos", "--task", a.task, "--num-trajectories",
+                            str(a.trajectories), "--out", str(a.work / "demos"), "--workers", "2", "--seed",
+                            str(a.seed)], check=True)
+    runs = {algo: a.work / algo for algo in a.algos}
+    if not a.report_only:
+        for algo, run in runs.items():
+            on_policy = algo in ("dapg", "ppo")
+            cmd = [sys.executable, "-m", "dpr_models.cli", "dapg", "--task", a.task, "--demos", str(demos), "--out",
+                   str(run), "--algo", algo, "--total-env-steps", str(a.budget), "--max-episode-steps",
+                   str(a.max_episode_steps), "--eval-episodes", str(a.eval_episodes), "--seed", str(a.seed),
+                   "--workers", str(a.workers if on_policy else 1),
+                   "--steps-per-iteration", "4000" if on_policy else "2000", "--eval-every", "10"]
+            if (run / "checkpoints" / "last").exists():
+                cmd.append("--resume")
+            print("$", " ".join(cmd), flush=True)
+            subprocess.run(cmd, check=True)
+    rows = []
+    if "dapg" in runs:
+        bc = curve(runs["dapg"])[:1]
+        rows.append(summary("BC only (dapg iteration 0)", bc))
+    names = {"dapg": "DAPG (PPO + demo term)", "ppo": "PPO from scratch", "rlpd": "RLPD (SAC + demo batches + demo term)",
+             "sac": "SAC from scratch"}
+    for algo, run in runs.items():
+        rows.append(summary(names.get(algo, algo), curve(run)))
+    print(f"\n{a.task}, success rate on held-out seeds (target {TARGET:.0%})")
+    print("| approach | evals | best | env steps at best | hours at best | env steps to target | env steps run | hours run |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+    for r in rows:
+        print(f"| {r['approach']} | {r['evals']} | {fmt(r.get('best'), '.0%')} | {fmt(r.get('best_steps'), ',')} | "
+              f"{fmt(r.get('best_hours'), '.2f')} | {fmt(r.get('target_steps'), ',') if r.get('evals') else '-'} | "
+              f"{fmt(r.get('last_steps'), ',')} | {fmt(r.get('last_hours'), '.2f')} |")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for algo, run in runs.items():
+        c = curve(run)
+        if not c:
+            continue
+        for ax, key, scale in ((axes[0], "env_steps", 1e6), (axes[1], "seconds", 3600)):
+            ax.plot([float(r[key]) / scale for r in c], [float(r["success_rate"]) for r in c], marker=".",
+                    label=names.get(algo, algo))
+    for ax, label in zip(axes, ("env steps (millions)", "wall time (hours, this machine)")):
+        ax.axhline(TARGET, color="grey", ls="--", lw=0.8)
+        ax.set(xlabel=label, ylabel="success rate (held-out seeds)", ylim=(-0.02, 1.02), title=a.task)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(a.work / "curves.png", dpi=120)
+    print(f"\ncurves: {a.work / 'curves.png'}")
+
+
+if __name__ == "__main__":
+    main()
