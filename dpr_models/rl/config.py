@@ -55,7 +55,8 @@ class RLConfig:
     bc_batch_size: int = 256
     """Demo transitions per warm-start batch."""
     demo_weight: float = 0.1
-    """lambda0: weight of the demo term (the demos' negative log-likelihood under the policy) at iteration 0."""
+    """lambda0: weight of the demo term at iteration 0 (dapg: the demos' negative log-likelihood under the
+    policy; rlpd: the squared error of its action to the demos')."""
     demo_decay: float = 0.95
     """lambda1: the demo term is weighted lambda0 * lambda1^k at iteration k."""
     obs_norm: Literal["auto", "online", "demos"] = "auto"
@@ -78,7 +79,7 @@ class RLConfig:
     target_kl: float = 0.1
     """Stop an iteration's epochs once the approximate KL passes this (0: never)."""
     init_log_std: float = -0.5
-    """Initial log standard deviation of the Gaussian policy when there is no warm start."""
+    """Initial log standard deviation of the policy's exploration noise (after the warm start too)."""
     # -- SAC (rlpd, sac) ----------------------------------------------------------------------------------
     batch_size: int = 256
     """Transitions per SAC update (rlpd: half from the demos, half online, as in RLPD)."""

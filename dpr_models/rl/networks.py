@@ -92,15 +92,26 @@ class GaussianPolicy(nn.Module):
         return a, logp
 
     def demo_nll(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Mean negative log-likelihood of demo actions (N, a) in [-1, 1] (DAPG's demo term; the BC warm start)."""
-        d = self.dist(obs)
+        """Mean negative log-likelihood of demo actions (N, a) in [-1, 1] under the Gaussian (DAPG's demo term)."""
+        return -self.dist(obs).log_prob(actions).sum(-1).mean()
+
+    def demo_mse(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Squared error of the deterministic action to demo actions (N, a), summed over action dimensions: the
+        warm start, and the demo term of the squashed (SAC) policy, whose likelihood would fight the entropy
+        bonus by shrinking the std."""
+        return (self.act(obs) - actions).pow(2).sum(-1).mean()
+
+    def demo_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.demo_mse(obs, actions) if self.squash else self.demo_nll(obs, actions)
+
+    @torch.no_grad()
+    def set_exploration(self, log_std: float) -> None:
+        """Exploration noise of a warm-started policy: the std of a squashed policy's head starts at exp(log_std)."""
         if self.squash:
-            a = actions.clamp(-0.999, 0.999)
-            u = torch.atanh(a)
-            logp = d.log_prob(u).sum(-1) - torch.log1p(-a.pow(2)).sum(-1)
-        else:
-            logp = d.log_prob(actions).sum(-1)
-        return -logp.mean()
+            out = self.net[-1]
+            half = out.out_features // 2
+            out.weight[half:].zero_()
+            out.bias[half:].fill_(log_std)
 
 
 class ValueNet(nn.Module):

@@ -81,7 +81,7 @@ class SAC:
             actor_loss = (alpha * logp - q).mean()
             loss = actor_loss
             if demo is not None and demo_weight > 0:
-                demo_loss = pi.demo_nll(demo["obs"].to(dev), demo["actions"].to(dev))
+                demo_loss = pi.demo_loss(demo["obs"].to(dev), demo["actions"].to(dev))
                 loss = loss + demo_weight * demo_loss
                 stats["demo_loss"] = float(demo_loss)
             self.actor_opt.zero_grad(set_to_none=True)

@@ -114,10 +114,11 @@ class Learner:
 
 def bc_warm_start(policy: GaussianPolicy, demos: DemoTransitions, cfg: RLConfig, device: torch.device,
                   gen: torch.Generator) -> float:
-    """Fit the policy to the demos' actions (maximum likelihood; PPO's state-independent std is left as
-    initialised, so exploration starts where RL expects it). Returns the last epoch's loss."""
+    """Fit the policy's mean action to the demos' actions (squared error); the std is left at exp(init_log_std),
+    so exploration starts where RL expects it. Returns the last epoch's loss."""
     params = [p for n, p in policy.named_parameters() if n != "log_std"]
     opt = torch.optim.Adam(params, lr=1e-3)
+    policy.set_exploration(cfg.init_log_std)
     obs, act = demos.obs.to(device), demos.actions.to(device)
     n, bs = len(obs), min(cfg.bc_batch_size, len(obs))
     loss_v = float("nan")
@@ -127,8 +128,7 @@ def bc_warm_start(policy: GaussianPolicy, demos: DemoTransitions, cfg: RLConfig,
         total = 0.0
         for s in range(0, n, bs):
             idx = perm[s:s + bs]
-            loss = policy.demo_nll(obs[idx], act[idx]) if policy.squash else \
-                (policy.dist(obs[idx]).mean - act[idx]).pow(2).sum(-1).mean()
+            loss = policy.demo_mse(obs[idx], act[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

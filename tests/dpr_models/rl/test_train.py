@@ -3,14 +3,12 @@ processes, resume after a kill, evaluation of the run, and the bad input it refu
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,20 +17,7 @@ from safetensors.torch import load_file
 
 from dpr_models.cli import main
 
-TINY = ["--steps-per-iteration", "100", "--bc-epochs", "3", "--eval-episodes", "2", "--eval-every", "1",
-        "--minibatch-size", "50", "--update-epochs", "2", "--max-episode-steps", "20", "--no-progress"]
-
-
-def rows(run: Path) -> list[dict]:
-    return list(csv.DictReader(open(run / "metrics.csv")))
-
-
-@pytest.fixture(scope="module")
-def dapg_run(ms3_demos, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("dapg") / "run"
-    assert main(["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out), "--workers", "2",
-                 "--total-env-steps", "200", *TINY]) == 0
-    return out
+from .conftest import TINY, rows
 
 
 def test_replayed_demos_are_real_states_of_successful_trajectories(dapg_run, ms3_demos):
