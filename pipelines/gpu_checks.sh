@@ -5,7 +5,10 @@
 # 1. bench_loaders --device cuda: the device halves (PhotometricAugment, DeviceViews with nvjpeg) on the GPU
 #    against the CPU loader, 224 and 112 px;
 # 2. bench_pretrain on cuda (bf16): instance / pixpro / dpr samples/s at 112 and 224, with augment=device-decode;
-# 3. a short dpr pretraining run on cuda through dpr-train's code path, resumed once (bf16, checkpoints).
+# 3. a short dpr pretraining run on cuda through dpr-train's code path, resumed once (bf16, checkpoints);
+# 4. issue 11: 100 motion-planned PickCube-v1 demos, then `dpr-train dapg` on physx_cuda with 1024 GPU envs
+#    (target: >= 90% success on held-out seeds within 10 minutes), then its eval on GPU envs.
+# CHECKS="loaders pretrain train dapg" picks sections (default: all; the dapg section alone is about 12 minutes).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-gpu_out}
@@ -19,18 +22,36 @@ if [ -d .whl ]; then
 fi
 { nvidia-smi -L; $PY -c "import torch, torchvision, numpy, cv2; print(torch.__version__, torchvision.__version__, numpy.__version__, cv2.__version__, torch.cuda.get_device_name())"; nproc; } 2>&1 | tee "$OUT/machine.txt"
 W=$(( $(nproc) > 8 ? 8 : $(nproc) ))
+CHECKS=${CHECKS:-loaders pretrain train dapg}
+want() { case " $CHECKS " in *" $1 "*) return 0;; esac; return 1; }
 run() { local name=$1; shift; echo "== $name: $*"; timeout "${LIMIT:-150}" "$@" 2>&1 | grep -v '%|' | tee "$OUT/$name.txt"; }
+if want loaders; then
 run loaders224 $PY pipelines/bench_loaders.py --device "$DEVICE" --frames 200
 run loaders112 $PY pipelines/bench_loaders.py --device "$DEVICE" --frames 200 --resolution 112
-for r in 112 224; do
+fi
+want pretrain && for r in 112 224; do
   run pretrain$r $PY pipelines/bench_pretrain.py --device "$DEVICE" --resolution $r --batch-size 256 --steps 12 \
     --augment device-decode --workers "$W" --frames 600
 done
 D=bench_out/pretrain/shards-600
+if want train; then
 rm -rf bench_out/gpu_run
 run train $PY -m dpr_models.cli pretrain --data $D --out bench_out/gpu_run --batch-size 128 --epochs 4 --max-steps 6 \
   --augment device-decode --num-workers "$W" --checkpoint-every 3 --no-progress --device "$DEVICE"
 run resume $PY -m dpr_models.cli pretrain --data $D --out bench_out/gpu_run --batch-size 128 --epochs 4 \
   --augment device-decode --num-workers "$W" --checkpoint-every 3 --no-progress --device "$DEVICE" --resume
 cp bench_out/gpu_run/metrics.csv "$OUT/gpu_run_metrics.csv" 2>/dev/null
+fi
+if want dapg; then
+  LIMIT=240 run dapg_demos $PY -m dpr_data.cli collect-demos --task PickCube-v1 --num-trajectories 100 \
+    --out bench_out/gpu_demos --workers "$W" --no-progress
+  rm -rf bench_out/gpu_dapg
+  LIMIT=${DAPG_LIMIT:-600} run dapg_cuda $PY -m dpr_models.cli dapg --task PickCube-v1 \
+    --demos bench_out/gpu_demos/PickCube-v1 --out bench_out/gpu_dapg --sim-backend physx_cuda --num-envs 1024 \
+    --device "$DEVICE" --steps-per-iteration 51200 --minibatch-size 1600 --max-episode-steps 100 \
+    --total-env-steps 50000000 --eval-every 5 --eval-episodes 100 --no-progress
+  cp bench_out/gpu_dapg/metrics.csv "$OUT/gpu_dapg_metrics.csv" 2>/dev/null
+  LIMIT=120 run dapg_eval $PY -m dpr_models.cli eval --policy bench_out/gpu_dapg --episodes 100 \
+    --sim-backend physx_cuda --no-progress
+fi
 echo "gpu_checks: done; results in $OUT"

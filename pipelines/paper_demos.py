@@ -1,11 +1,14 @@
 """The paper's demonstration set, as one recipe.
 
-    python pipelines/paper_demos.py OUT [--workers 8] [--scale 0.01] [--ms2-dir DIR] [--ycb-expert policy:PATH]
+    python pipelines/paper_demos.py OUT [--workers 8] [--scale 0.01] [--ms2-dir DIR] [--ycb-expert dapg:RUN]
+                                        [--motion-planning]
 
-- PickCube-v1 1000 and StackCube-v1 1000 trajectories by ManiSkill's motion planner (the paper used DAPG
-  experts for these; their policy checkpoints plug in as `--expert policy:PATH` once that expert exists).
+- PickCube-v1 1000 and StackCube-v1 1000 trajectories by the state experts shipped in experts/<task>/ (the
+  paper's data came from DAPG experts; see the README for how ours were trained), or by ManiSkill's motion
+  planner with --motion-planning or where no expert is shipped.
 - PickSingleYCB-v1 6500, when the YCB assets are in MS_ASSET_DIR and an expert is given (--ycb-expert
-  policy:PATH: ManiSkill 3.0.1 ships no motion-planning solution for it); otherwise reported and skipped.
+  dapg:RUN, rlpd:RUN or policy:PATH: ManiSkill 3.0.1 ships no motion-planning solution for it); otherwise
+  reported and skipped.
 - Fill-v0, Hang-v0, Excavate-v0 (190 motion-planned trajectories each) from ManiSkill 2 files replayed with
   ManiSkill 2's own tool (`python -m mani_skill2.trajectory.replay_trajectory -o rgbd -c pd_ee_delta_pose`
   on a CUDA machine): give their folder as --ms2-dir, holding one `<Task>*.h5` per task (several are an error).
@@ -22,6 +25,9 @@ from dpr_data.errors import DprDataError
 from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
 from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from shipped_experts import expert_for  # noqa: E402
+
 COLLECT = {"PickCube-v1": 1000, "StackCube-v1": 1000, "PickSingleYCB-v1": 6500}
 MS2_SOFT_BODY = ("Fill-v0", "Hang-v0", "Excavate-v0")
 
@@ -32,17 +38,18 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--scale", type=float, default=1.0)
     ap.add_argument("--ms2-dir", type=Path)
-    ap.add_argument("--ycb-expert", help="policy:PATH of a PickSingleYCB-v1 expert (e.g. a DAPG policy)")
+    ap.add_argument("--ycb-expert", help="dapg:RUN, rlpd:RUN or policy:PATH of a PickSingleYCB-v1 expert")
+    ap.add_argument("--motion-planning", action="store_true", help="ManiSkill's planner even where an expert is shipped")
     a = ap.parse_args()
     failed = 0
     for task, n in COLLECT.items():
-        expert = "motion-planning"
+        expert = ("motion-planning" if a.motion_planning else expert_for(task)) or "motion-planning"
         if task == "PickSingleYCB-v1":
-            if not a.ycb_expert:
+            expert = a.ycb_expert or expert_for(task)
+            if not expert:
                 print(f"{task}: skipped: ManiSkill ships no motion-planning solution for it; give --ycb-expert "
-                      "policy:PATH", file=sys.stderr)
+                      "dapg:RUN", file=sys.stderr)
                 continue
-            expert = a.ycb_expert
         try:
             m = collect_demos(CollectDemosConfig(task=task, out=a.out, num_trajectories=max(1, round(n * a.scale)),
                                                  workers=a.workers, expert=expert))

@@ -8,7 +8,8 @@
 Stages (each a real `dpr-data` / `dpr-train` call, printed as its command line; finished ones are skipped,
 interrupted ones resumed):
   1. data: the ScanNet shards (--scannet, or the built-in sample made and built in OUT/data/scannet) and the
-     demos (--demos with <task>/ folders, or collect-demos with ManiSkill's motion planner into OUT/data/demos)
+     demos (--demos with <task>/ folders, or collect-demos into OUT/data/demos by the expert shipped in
+     experts/<task>/, else ManiSkill's motion planner; --demo-expert motion-planning forces the planner)
   2. pretrain: one run per pretraining method in OUT/pretrain/<method>
   3. bc + online evaluation: OUT/bc/<task>/<method>-<proprio>-s<seed>
   4. results: OUT/results.csv (one row per run), OUT/table.md (Table I's layout: methods x tasks, mean +- std
@@ -33,6 +34,9 @@ from typing import Literal
 
 import numpy as np
 import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from shipped_experts import expert_for  # noqa: E402
 
 log = logging.getLogger("paper_table")
 METHODS = ("scratch", "supervised", "instance", "pixpro", "dpr", "rgbd")
@@ -96,6 +100,9 @@ class GridConfig:
     """A folder of demos task folders <task>/ (default: collect-demos into OUT/data/demos)."""
     supervised_weights: Path | None = None
     """A local torchvision resnet18 ImageNet state dict (.pth or .safetensors); without it 'supervised' is skipped."""
+    demo_expert: Literal["shipped", "motion-planning"] = "shipped"
+    """Who collects the demos (without --demos): the state expert shipped in experts/<task>/ where there is one
+    (the paper's data came from DAPG experts), else ManiSkill's motion planner."""
     bc_args: str = ""
     """Extra `dpr-train bc` flags after the preset's (the last of a repeated flag wins): --bc-args="--epochs 10"."""
     pretrain_args: str = ""
@@ -152,8 +159,10 @@ def data_stage(cfg: GridConfig, p: Preset, tasks: tuple[str, ...], methods: tupl
         demos = data / "demos"
         depth = ["--depth"] if "rgbd" in methods else []
         for task in tasks:
+            expert = expert_for(task) if cfg.demo_expert == "shipped" else None
             _call("dpr-data", ["collect-demos", "--task", task, "--out", str(demos), "--num-trajectories",
-                               str(p.trajectories), "--image-size", str(p.image_size), *depth, "--workers", "1"])
+                               str(p.trajectories), "--image-size", str(p.image_size), *depth, "--workers", "1",
+                               *(["--expert", expert] if expert else [])])
     return scannet, demos
 
 
