@@ -78,8 +78,10 @@ class RLConfig:
     """Value-loss weight."""
     target_kl: float = 0.1
     """Stop an iteration's epochs once the approximate KL passes this (0: never)."""
-    init_log_std: float = -0.5
-    """Initial log standard deviation of the policy's exploration noise (after the warm start too)."""
+    init_log_std: float = -2.0
+    """Log standard deviation of the policy's exploration noise at the start (after the warm start too). In
+    pd_ee_delta_pose the demos' actions have a std of 0.01-0.13 in the arm dimensions: ManiSkill PPO's -0.5
+    (std 0.6) drowns a warm-started policy (PickCube-v1: 2% after 140K steps, against 44% at 240K with -2)."""
     # -- SAC (rlpd, sac) ----------------------------------------------------------------------------------
     batch_size: int = 256
     """Transitions per SAC update (rlpd: half from the demos, half online, as in RLPD)."""

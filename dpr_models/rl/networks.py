@@ -9,6 +9,10 @@ import torch
 from torch import nn
 
 
+class NonFinite(ValueError):
+    """A loss, weight, action or observation is NaN or infinite: training stops (the CLI names the iteration)."""
+
+
 def mlp(i: int, o: int, hidden: int, act: type[nn.Module] = nn.Tanh, layer_norm: bool = False,
         out_gain: float = 1.0) -> nn.Sequential:
     layers: list[nn.Module] = []
@@ -75,7 +79,7 @@ class GaussianPolicy(nn.Module):
             log_std = log_std.clamp(-5.0, 2.0)
         else:
             mean, log_std = out, self.log_std.expand_as(out)
-        return torch.distributions.Normal(mean, log_std.exp())
+        return torch.distributions.Normal(mean, log_std.exp(), validate_args=False)  # NaNs: checked by the caller
 
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
         """Actions in [-1, 1] (ManiSkill's normalised action spaces)."""

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .networks import GaussianPolicy, ValueNet
+from .networks import GaussianPolicy, NonFinite, ValueNet
 
 
 @dataclass
@@ -35,6 +35,8 @@ def collect(policy: GaussianPolicy, value: ValueNet, envs, obs: torch.Tensor, st
             d = policy.dist(obs)
             a = d.sample()
             v = value(policy.norm(obs))
+        if not torch.isfinite(a).all():
+            raise NonFinite("the policy's action became non-finite")
         envs.step_async(a.clamp(-1.0, 1.0))
         st = envs.step_wait()
         done = st.terminated | st.truncated
@@ -97,6 +99,8 @@ def update(policy: GaussianPolicy, value: ValueNet, opt: torch.optim.Optimizer, 
                 j = torch.randint(len(demos), (mb,), generator=generator).to(dev)
                 demo_loss = policy.demo_nll(demos.obs[j].to(dev), demos.actions[j].to(dev))
                 loss = loss + demo_weight * demo_loss
+            if not torch.isfinite(loss):
+                raise NonFinite("the PPO loss became non-finite")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], 0.5)

@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from .networks import GaussianPolicy, TwinQ
+from .networks import GaussianPolicy, NonFinite, TwinQ
 
 FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated")
 
@@ -71,10 +71,12 @@ class SAC:
             target = self.q_target(next_n, a2).min(0).values - alpha * logp2
             y = b["rewards"] + cfg.gamma * target  # bootstrap at every episode end (ManiSkill: "always")
         q_loss = (self.q(obs_n, b["actions"]) - y).pow(2).mean(1).sum()
+        if not torch.isfinite(q_loss):
+            raise NonFinite("the critic loss became non-finite")
         self.q_opt.zero_grad(set_to_none=True)
         q_loss.backward()
         self.q_opt.step()
-        stats = {"critic_loss": float(q_loss), "alpha": float(alpha)}
+        stats = {"critic_loss": float(q_loss.detach()), "alpha": float(alpha)}
         if self.updates >= cfg.critic_warmup:
             a, logp = pi.sample_squashed(b["obs"])
             q = self.q(obs_n.detach(), a).min(0).values

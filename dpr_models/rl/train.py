@@ -35,17 +35,13 @@ from .config import RESUMABLE, RLConfig
 from .demos import DemoTransitions, check_demos, replay_demos
 from .envs import ROBOT, make_envs
 from .evaluate import eval_seeds, run_eval
-from .networks import GaussianPolicy, ValueNet
+from .networks import GaussianPolicy, NonFinite, ValueNet
 from .sac import FIELDS, SAC, Replay
 
 log = logging.getLogger(__name__)
 METRICS = ("iteration", "env_steps", "seconds", "episodes", "return", "train_success", "success_rate", "demo_weight",
            "bc_loss", "pg_loss", "value_loss", "demo_loss", "entropy", "approx_kl", "critic_loss", "actor_loss", "alpha",
            "env_steps_per_s")
-
-
-class NonFinite(ValueError):
-    pass
 
 
 def _opt_tensors(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
@@ -286,8 +282,59 @@ def train(cfg: RLConfig) -> dict:
         bar = tqdm(total=cfg.total_env_steps, initial=min(state["env_steps"], cfg.total_env_steps), unit="step",
                    desc=f"{cfg.algo} {cfg.task}", disable=not cfg.progress, dynamic_ncols=True)
         row: dict = {}
-        pending = 0.0
         running_ret = torch.zeros(envs.num_envs, dtype=torch.float64)  # returns of the episodes in progress
+        roll = {"obs": obs, "pending": 0.0}
+
+        def on_policy_iteration(w: float, on_step) -> dict:
+            batch, roll["obs"] = ppo.collect(learner.policy, learner.value, envs, roll["obs"], per_env, cfg.gamma, on_step)
+            stats = ppo.update(learner.policy, learner.value, learner.opt, batch, cfg, w, demos, gen)
+            # after the update: its ratios compare log-probabilities under the normaliser of the rollout
+            if cfg.online_norm:
+                learner.policy.norm.update(batch.obs.reshape(-1, batch.obs.shape[-1]))
+            return stats
+
+        def off_policy_iteration(k: int, w: float, on_step) -> dict:
+            chunk = {f: [] for f in FIELDS}
+            sums: dict = {}
+            n_upd = 0
+            half = cfg.batch_size // 2 if cfg.uses_demo_batches else 0
+            for _ in range(per_env):
+                obs = roll["obs"]
+                with torch.no_grad():
+                    a, _ = learner.policy.sample_squashed(obs)
+                if not torch.isfinite(a).all():
+                    raise NonFinite("the policy's action became non-finite")
+                envs.step_async(a)  # the env steps while the learner updates
+                if replay.size >= cfg.learning_starts:
+                    roll["pending"] += envs.num_envs * cfg.updates_per_step
+                    while roll["pending"] >= 1.0:
+                        b = replay.sample(cfg.batch_size - half, gen)
+                        demo_b = None
+                        if half or w > 0:
+                            j = torch.randint(len(demos), (max(half, cfg.batch_size // 2),), generator=gen)
+                            demo_b = {f: getattr(demos, f)[j] for f in FIELDS}
+                        if half:
+                            b = {f: torch.cat([b[f], demo_b[f][:half]]) for f in FIELDS}
+                        for key, v in learner.sac.update(b, demo_b, w).items():
+                            sums[key] = sums.get(key, 0.0) + v
+                        n_upd += 1
+                        roll["pending"] -= 1.0
+                st = envs.step_wait()
+                on_step(st)
+                t = {"obs": obs, "actions": a, "rewards": st.reward, "next_obs": st.final_obs, "terminated": st.terminated}
+                for f in FIELDS:
+                    chunk[f].append(t[f].detach().cpu())
+                replay.add(**t)
+                roll["obs"] = st.obs
+            chunk = {f: torch.cat(v) for f, v in chunk.items()}
+            if cfg.online_norm:
+                learner.policy.norm.update(chunk["obs"].to(device))
+            buf_dir.mkdir(exist_ok=True)  # this iteration's transitions, for a resume (atomic)
+            save_file({f: v.contiguous() for f, v in chunk.items()}, str(buf_dir / f".{k:06d}.tmp"))
+            os.replace(buf_dir / f".{k:06d}.tmp", buf_dir / f"{k:06d}.safetensors")
+            state["updates"] = learner.sac.updates
+            return {key: v / max(1, n_upd) for key, v in sums.items()}
+
         while state["env_steps"] < cfg.total_env_steps:
             k = state["iteration"] + 1
             w = cfg.demo_weight_at(k)
@@ -296,8 +343,7 @@ def train(cfg: RLConfig) -> dict:
 
             def on_step(st):
                 if not torch.isfinite(st.obs).all() or not torch.isfinite(st.reward).all():
-                    raise NonFinite(f"iteration {k}: the env returned a non-finite observation or reward; stopped, "
-                                    f"{ckpts / 'last'} is intact")
+                    raise NonFinite("the env returned a non-finite observation or reward")
                 running_ret.add_(st.reward.cpu().double())
                 done = (st.terminated | st.truncated).cpu()
                 for i in torch.nonzero(done).flatten().tolist():
@@ -305,52 +351,10 @@ def train(cfg: RLConfig) -> dict:
                     ep_success.append(bool(st.success[i]))
                     running_ret[i] = 0.0
 
-            stats: dict = {}
-            if cfg.on_policy:
-                batch, obs = ppo.collect(learner.policy, learner.value, envs, obs, per_env, cfg.gamma, on_step)
-                stats = ppo.update(learner.policy, learner.value, learner.opt, batch, cfg, w, demos, gen)
-                # after the update: its ratios compare log-probabilities under the normaliser of the rollout
-                if cfg.online_norm:
-                    learner.policy.norm.update(batch.obs.reshape(-1, batch.obs.shape[-1]))
-            else:
-                chunk = {f: [] for f in FIELDS}
-                sums: dict = {}
-                n_upd = 0
-                for _ in range(per_env):
-                    with torch.no_grad():
-                        a, _ = learner.policy.sample_squashed(obs)
-                    envs.step_async(a)
-                    if replay.size >= cfg.learning_starts:
-                        pending += envs.num_envs * cfg.updates_per_step
-                        while pending >= 1.0:
-                            half = cfg.batch_size // 2 if cfg.uses_demo_batches else 0
-                            b = replay.sample(cfg.batch_size - half, gen)
-                            demo_b = None
-                            if half or w > 0:
-                                j = torch.randint(len(demos), (max(half, cfg.batch_size // 2),), generator=gen)
-                                demo_b = {f: getattr(demos, f)[j] for f in FIELDS}
-                            if half:
-                                b = {f: torch.cat([b[f], demo_b[f][:half]]) for f in FIELDS}
-                            s = learner.sac.update(b, demo_b, w)
-                            for key, v in s.items():
-                                sums[key] = sums.get(key, 0.0) + v
-                            n_upd += 1
-                            pending -= 1.0
-                    st = envs.step_wait()
-                    on_step(st)
-                    for f, v in (("obs", obs), ("actions", a), ("rewards", st.reward), ("next_obs", st.final_obs),
-                                 ("terminated", st.terminated)):
-                        chunk[f].append(v.detach().cpu())
-                    replay.add(obs=obs, actions=a, rewards=st.reward, next_obs=st.final_obs, terminated=st.terminated)
-                    obs = st.obs
-                chunk = {f: torch.cat(v) for f, v in chunk.items()}
-                if cfg.online_norm:
-                    learner.policy.norm.update(chunk["obs"].to(device))
-                buf_dir.mkdir(exist_ok=True)
-                save_file({f: v.contiguous() for f, v in chunk.items()}, str(buf_dir / f".{k:06d}.tmp"))
-                os.replace(buf_dir / f".{k:06d}.tmp", buf_dir / f"{k:06d}.safetensors")
-                stats = {key: v / max(1, n_upd) for key, v in sums.items()}
-                state["updates"] = learner.sac.updates
+            try:
+                stats = on_policy_iteration(w, on_step) if cfg.on_policy else off_policy_iteration(k, w, on_step)
+            except NonFinite as e:
+                raise NonFinite(f"iteration {k}: {e}; stopped, {ckpts / 'last'} is intact") from None
             steps = per_env * envs.num_envs
             state["iteration"], state["env_steps"] = k, state["env_steps"] + steps
             state["episodes"] = state.get("episodes", 0) + len(ep_returns)

@@ -1,0 +1,59 @@
+"""The experts shipped in experts/<task>/: their config is the README's command, and collect-demos with them
+writes successful trajectories in the real simulator."""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+import tyro
+
+from dpr_models.rl.config import RLConfig
+
+REPO = Path(__file__).resolve().parents[3]
+SHIPPED = sorted(p.parent for p in (REPO / "experts").glob("*/config.json"))
+
+
+def readme_command(task: str) -> list[str]:
+    text = (REPO / "README.md").read_text()
+    block = text[text.index("### Shipped experts"):]
+    lines = [m.group(1) for m in re.finditer(r"^(dpr-train dapg --task (\S+) .*)$", block, re.M) if m.group(2) == task]
+    assert len(lines) == 1, f"the README gives {len(lines)} commands for the {task} expert"
+    return shlex.split(lines[0])[2:]
+
+
+def test_pickcube_is_shipped():
+    assert REPO / "experts" / "PickCube-v1" in SHIPPED
+
+
+@pytest.mark.parametrize("expert", SHIPPED, ids=lambda p: p.name)
+def test_shipped_config_is_the_readme_command(expert):
+    saved = json.loads((expert / "config.json").read_text())
+    cfg = tyro.cli(RLConfig, args=readme_command(expert.name))
+    for key, value in cfg.to_json().items():
+        if key in ("demos", "out", "progress", "resume"):
+            continue
+        if key == "control_mode" and value == "":
+            continue  # '' is the demos' control mode, which config.json records resolved
+        assert saved[key] == value, f"{expert.name}: {key} is {saved[key]!r} in config.json, {value!r} in the README"
+    best = json.loads((expert / "checkpoints" / "best" / "state.json").read_text())["best"]
+    assert (expert / "checkpoints" / "best" / "policy.safetensors").is_file() and best["success_rate"] > 0
+
+
+@pytest.mark.parametrize("expert", SHIPPED, ids=lambda p: p.name)
+def test_collect_with_the_shipped_expert_keeps_successful_trajectories(expert, tmp_path):
+    from dpr_data.loaders import demo_trajectories
+    from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
+
+    family = {"dapg": "dapg", "ppo": "dapg", "rlpd": "rlpd", "sac": "rlpd"}[json.loads((expert / "config.json").read_text())["algo"]]
+    m = collect_demos(CollectDemosConfig(task=expert.name, out=tmp_path, expert=f"{family}:{expert}", num_trajectories=3,
+                                         image_size=32, max_episode_steps=100, progress=False))
+    extra = m.model_extra
+    assert extra["trajectories"] == 3 and extra["expert"] == f"{family}:{expert}" and extra["attempts"] >= 3
+    assert extra["success_rate"] == 3 / extra["attempts"]
+    demos = demo_trajectories(tmp_path / expert.name, "train")
+    assert demos.control_mode == "pd_ee_delta_pose" and all(t.success for t in demos.trajectories)
+    assert all(len(t.actions) < 100 for t in demos.trajectories)  # each ends at its first success
