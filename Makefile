@@ -30,8 +30,8 @@ test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
 # The main job on the built-in sample, end to end: a ScanNet-layout source -> shards (verified, previewed) ->
-# DPR pretraining (a few steps) -> motion-planned PickCube demos -> BC (scratch and DPR encoders) -> online
-# evaluation -> results table and plot -> Grad-CAM of the encoder -> the sample datasets' cards.
+# DPR pretraining (a few steps) -> PickCube demos by the shipped DAPG expert (experts/PickCube-v1) -> BC (scratch
+# and DPR encoders) -> online evaluation -> results table and plot -> Grad-CAM of the encoder -> the sample datasets' cards.
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(BIN)/dpr-data make-sample $(DEMO)/source
