@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(BIN)/ruff check dpr_data dpr_models pipelines tests
-	$(BIN)/python -m pytest -q -rs   # -rs: say why anything was skipped (a missing ../shared)
+	$(BIN)/python -m pytest -q -rs --durations=15   # -rs: say why anything was skipped (a missing ../shared)
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
