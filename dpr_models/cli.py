@@ -93,7 +93,9 @@ def run(cmd) -> int:
 def is_rl_run(path: Path) -> bool:
     """A dpr-train dapg run folder or one of its checkpoints (config.json says kind dpr-rl-expert)."""
     try:
-        return json.loads((Path(path) / "config.json").read_text()).get("kind") == "dpr-rl-expert"
+        from .rl.train import KIND
+
+        return json.loads((Path(path) / "config.json").read_text()).get("kind") == KIND
     except (OSError, ValueError):
         return False
 

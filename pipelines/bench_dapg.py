@@ -3,6 +3,7 @@ and budget; success rate on held-out seeds against env steps and wall time.
 
     python pipelines/bench_dapg.py [--task PickCube-v1] [--demos DIR] [--trajectories 100] [--budget 1000000]
                                    [--algos dapg ppo rlpd sac] [--work bench_out/dapg] [--workers 2]
+                                   [--eval-episodes 100] [--rl-args "--init-log-std -0.5"] [--report-only]
 
 Demos: --demos, else --trajectories motion-planned demos collected into WORK/demos (split 8/1/1: 80 train).
 Each algorithm is one `dpr-train dapg --algo A` run in WORK/<algo> (rerunning resumes each to the budget, so
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -50,6 +52,7 @@ def main() -> None:
     ap.add_argument("--max-episode-steps", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=Path("bench_out/dapg"))
+    ap.add_argument("--rl-args", default="", help='extra dpr-train dapg flags for every run, e.g. "--init-log-std -0.5"')
     ap.add_argument("--report-only", action="store_true", help="print and plot the runs as they are")
     a = ap.parse_args()
     a.work.mkdir(parents=True, exist_ok=True)
@@ -68,7 +71,7 @@ def main() -> None:
                    str(run), "--algo", algo, "--total-env-steps", str(a.budget), "--max-episode-steps",
                    str(a.max_episode_steps), "--eval-episodes", str(a.eval_episodes), "--seed", str(a.seed),
                    "--workers", str(a.workers if on_policy else 1),
-                   "--steps-per-iteration", "4000" if on_policy else "2000", "--eval-every", "10"]
+                   "--steps-per-iteration", "4000" if on_policy else "2000", "--eval-every", "10", *shlex.split(a.rl_args)]
             if (run / "checkpoints" / "last").exists():
                 cmd.append("--resume")
             print("$", " ".join(cmd), flush=True)

@@ -6,16 +6,17 @@
 Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware, resumable (state_dict).
     OnlineObservations(path)   a demos dataset's simulator, observed through the same transform (evaluation)
     demo_trajectories(path, split)   whole demo trajectories (seed, actions): what RL experts replay
+    make_state_env(task, control_mode, steps), check_task(task)   the simulator as RL experts see it
 """
 
 from ..errors import DprDataError as DataError  # what a bad path or manifest raises, for callers to report
 from .bc import bc_loader
 from .decode import DecodeError, decode_member
 from .device import FinishViews
-from .online import OnlineObservations
+from .online import OnlineObservations, check_task, make_state_env
 from .pretrain import pretrain_loader
 from .stream import ShardLoader
 from .trajectories import DemoTrajectories, DemoTrajectory, demo_trajectories
 
 __all__ = ["bc_loader", "FinishViews", "OnlineObservations", "pretrain_loader", "ShardLoader", "decode_member", "DecodeError", "DataError",
-           "demo_trajectories", "DemoTrajectories", "DemoTrajectory"]
+           "demo_trajectories", "DemoTrajectories", "DemoTrajectory", "make_state_env", "check_task"]

@@ -8,7 +8,8 @@ transform as its shards, so a policy is evaluated on exactly the inputs it was t
     action = obs.action(policy_output)                # unnormalised with stats.json, clipped to the action space
 
 `eval_seeds(n)` are episode seeds disjoint from every trajectory seed in the dataset (all splits), the same
-for every method evaluated on it.
+for every method evaluated on it. `make_state_env(task, ...)` is the same simulator seen as ManiSkill's flat
+state vector (the RL experts' observation), `check_task(task)` its one-line check of task and assets.
 """
 
 from __future__ import annotations
@@ -136,3 +137,23 @@ class OnlineObservations:
         if self.low is not None:
             a = np.clip(a, self.low, self.high)
         return a
+
+
+def make_state_env(task: str, control_mode: str, max_episode_steps: int, robot: str | None = None, **kwargs):
+    """A ManiSkill env of `task` observed as the flat `state` vector with the normalized_dense reward (what the RL
+    experts train on): CPU unless kwargs say otherwise; robot None is the task's default robot. Simulator
+    failures are one line (DataError)."""
+    from ..maniskill.runtime import make_env
+
+    kw = dict(obs_mode="state", control_mode=control_mode, reward_mode="normalized_dense",
+              max_episode_steps=max_episode_steps, **kwargs)
+    if robot:
+        kw["robot_uids"] = robot
+    return make_env(task, **kw)
+
+
+def check_task(task: str) -> None:
+    """One line (DataError) if `task` is unknown or its assets are missing."""
+    from ..maniskill.runtime import check_task as check
+
+    check(task)

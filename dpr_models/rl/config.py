@@ -119,6 +119,9 @@ class RLConfig:
                      "bc_batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.minibatch_size < 2 or self.batch_size < 2:
+            raise ValueError(f"--minibatch-size and --batch-size must be >= 2 (advantages are standardised per "
+                             f"minibatch), got {self.minibatch_size} and {self.batch_size}")
         for name in ("bc_epochs", "learning_starts", "critic_warmup", "eval_every", "keep_checkpoints", "demo_weight",
                      "ent_coef", "target_kl", "updates_per_step"):
             if getattr(self, name) < 0:

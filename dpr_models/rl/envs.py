@@ -14,24 +14,15 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from dpr_data import loaders
 from dpr_data.loaders import DataError
 
 ROBOT = "panda_wristcam"  # the robot collect-demos records with: the expert sees the same arm it will drive
 
 
-def env_kwargs(control_mode: str, max_episode_steps: int, robot: str | None = ROBOT) -> dict:
-    kw = dict(obs_mode="state", control_mode=control_mode, reward_mode="normalized_dense",
-              max_episode_steps=max_episode_steps)
-    if robot:
-        kw["robot_uids"] = robot
-    return kw
-
-
 def make_state_env(task: str, control_mode: str, max_episode_steps: int, robot: str | None = ROBOT, **kw):
     """One state env (CPU unless sim_backend says otherwise); simulator failures are one line (DataError)."""
-    from dpr_data.maniskill.runtime import make_env
-
-    return make_env(task, **env_kwargs(control_mode, max_episode_steps, robot), **kw)
+    return loaders.make_state_env(task, control_mode, max_episode_steps, robot, **kw)
 
 
 def state_obs(env) -> np.ndarray:
@@ -78,9 +69,7 @@ class CpuEnvs:
                  robot: str | None = ROBOT):
         from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
-        from dpr_data.maniskill.runtime import check_task
-
-        check_task(task)  # one line for an unknown task or missing assets, before any process starts
+        loaders.check_task(task)  # one line for an unknown task or missing assets, before any process starts
         self.device, self.num_envs = device, n
         try:
             self.env = AsyncVectorEnv([_CpuFactory(task, control_mode, max_episode_steps, robot)] * n,
@@ -136,8 +125,7 @@ class GpuEnvs:
         self._actions = None
 
     def reset(self, seeds: list[int], reconfigure: bool = False) -> torch.Tensor:
-        # ManiSkill seeds a GPU batch as a whole, from its first seed
-        obs, _ = self.env.reset(seed=int(seeds[0]), options={"reconfigure": True} if reconfigure else {})
+        obs, _ = self.env.reset(seed=[int(s) for s in seeds], options={"reconfigure": True} if reconfigure else {})
         return obs.to(self.device).float()
 
     def step_async(self, actions: torch.Tensor) -> None:

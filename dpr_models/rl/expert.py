@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file
 
 from .envs import make_envs, state_obs
@@ -37,7 +38,7 @@ def load_state_policy(checkpoint: Path, device: str | torch.device = "cpu") -> t
         cfg = json.loads((checkpoint / "config.json").read_text())
         policy = GaussianPolicy(int(cfg["obs_dim"]), int(cfg["act_dim"]), int(cfg["hidden"]), bool(cfg["squash"]))
         policy.load_state_dict(load_file(str(checkpoint / "policy.safetensors"), device="cpu"))
-    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as e:
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError, SafetensorError) as e:
         raise ValueError(f"{checkpoint}: not a dapg checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
     return policy.to(device).eval(), cfg
 

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
@@ -39,6 +40,7 @@ from .networks import GaussianPolicy, NonFinite, ValueNet
 from .sac import FIELDS, SAC, Replay
 
 log = logging.getLogger(__name__)
+KIND = "dpr-rl-expert"  # config.json's kind: what eval, collect-demos and --resume recognise
 METRICS = ("iteration", "env_steps", "seconds", "episodes", "return", "train_success", "success_rate", "demo_weight",
            "bc_loss", "pg_loss", "value_loss", "demo_loss", "entropy", "approx_kl", "critic_loss", "actor_loss", "alpha",
            "env_steps_per_s")
@@ -133,8 +135,23 @@ def bc_warm_start(policy: GaussianPolicy, demos: DemoTransitions, cfg: RLConfig,
     return loss_v
 
 
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _load(path: Path, hint: str = "") -> dict[str, torch.Tensor]:
+    try:
+        return load_file(str(path))
+    except (OSError, SafetensorError) as e:
+        raise ValueError(f"{path}: unreadable ({e}){hint}") from None
+
+
 def _check_resume(saved: dict, now: dict, where: Path) -> None:
-    changed = [k for k in now if k not in RESUMABLE and k in saved and _norm(saved[k], k) != _norm(now[k], k)]
+    """Options that must match on --resume (the run folder itself may have moved: `out` is not compared)."""
+    changed = [k for k in now if k not in (*RESUMABLE, "out") and k in saved and _norm(saved[k], k) != _norm(now[k], k)]
     if changed:
         flags = ", ".join("--" + k.replace("_", "-") for k in changed)
         raise ValueError(f"{where}: --resume with changed options ({flags}); rerun with the run's options or choose "
@@ -142,7 +159,7 @@ def _check_resume(saved: dict, now: dict, where: Path) -> None:
 
 
 def _norm(v, key: str):
-    if key in ("demos", "out") and isinstance(v, str) and "://" not in v:
+    if key == "demos" and isinstance(v, str) and "://" not in v:
         return str(Path(v).resolve())
     return v
 
@@ -173,24 +190,36 @@ def train(cfg: RLConfig) -> dict:
         raise ValueError("--sim-backend physx_cuda trains on the GPU: pass --device cuda (or auto on a CUDA machine)")
     out, ckpts = Path(cfg.out), Path(cfg.out) / "checkpoints"
     control_mode = check_demos(Path(cfg.demos), cfg.task, cfg.control_mode)
+    state = None
     if cfg.resume:
-        if not (ckpts / "last").exists():
+        now = {**cfg.to_json(), "control_mode": control_mode}
+        prior = _read_json(out / "config.json")
+        if (ckpts / "last").exists():
+            saved = _read_json(ckpts / "last" / "config.json")
+            if saved is None or saved.get("kind") != KIND:
+                raise ValueError(f"{out}: not a dpr-train dapg run (its checkpoints/last has no dapg config)")
+            _check_resume(saved, now, out)
+            state = _read_json(ckpts / "last" / "state.json")
+            if state is None:
+                raise ValueError(f"{ckpts / 'last' / 'state.json'}: missing or unreadable")
+        elif prior is not None and prior.get("kind") == KIND:
+            _check_resume(prior, now, out)  # killed before its first checkpoint: it starts again in place
+        else:
             raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
-        saved = json.loads((ckpts / "last" / "config.json").read_text())
-        _check_resume(saved, {**cfg.to_json(), "control_mode": control_mode}, out)
-        state = json.loads((ckpts / "last" / "state.json").read_text())
-    elif (ckpts / "last").exists() or (out.exists() and any(out.iterdir())):
+    elif out.exists() and any(out.iterdir()):
         raise ValueError(f"{out}: not empty; pass --resume to continue a run or choose another --out")
-    else:
-        state = None
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     out.mkdir(parents=True, exist_ok=True)
     keep_dataset_metadata(Path(cfg.demos), out / "dataset")
     demo_file = out / "demos.safetensors"
-    demos = DemoTransitions.load(demo_file) if demo_file.exists() else replay_demos(Path(cfg.demos), cfg.task,
-                                                                                   control_mode, cfg.progress)
-    if not demo_file.exists():
+    if demo_file.exists():
+        try:
+            demos = DemoTransitions.load(demo_file)
+        except (OSError, SafetensorError, KeyError, ValueError) as e:
+            raise ValueError(f"{demo_file}: unreadable ({e}); delete it to replay the demos again") from None
+    else:
+        demos = replay_demos(Path(cfg.demos), cfg.task, control_mode, cfg.progress)
         demos.save(demo_file)
     envs = make_envs(cfg.task, control_mode, cfg.max_episode_steps, cfg.envs, cfg.sim_backend, device)
     eval_envs = None
@@ -200,16 +229,16 @@ def train(cfg: RLConfig) -> dict:
                              f"env's {envs.obs_dim}/{envs.act_dim}-D")
         config = {**cfg.to_json(), "control_mode": control_mode, "robot": ROBOT, "obs_dim": envs.obs_dim,
                   "act_dim": envs.act_dim, "squash": not cfg.on_policy, "demo_trajectories": demos.trajectories,
-                  "demo_transitions": len(demos), "kind": "dpr-rl-expert"}
+                  "demo_transitions": len(demos), "kind": KIND}
         (out / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
         learner = Learner(cfg, envs.obs_dim, envs.act_dim, device)
         replay = None if cfg.on_policy else Replay(cfg.buffer_size, envs.obs_dim, envs.act_dim)
         buf_dir = out / "buffer"
         if state is not None:
             last = (ckpts / "last").resolve()
-            learner.policy.load_state_dict(load_file(str(last / "policy.safetensors")))
-            learner.load_training(load_file(str(last / "training.safetensors")), state.get("updates", 0))
-            rng = load_file(str(last / "rng.safetensors"))
+            learner.policy.load_state_dict(_load(last / "policy.safetensors"))
+            learner.load_training(_load(last / "training.safetensors"), state.get("updates", 0))
+            rng = _load(last / "rng.safetensors")
             torch.set_rng_state(rng["torch"])
             gen.set_state(rng["sampler"])
             if replay is not None and buf_dir.is_dir():
@@ -217,19 +246,30 @@ def train(cfg: RLConfig) -> dict:
                     if int(f.stem) > state["iteration"]:
                         f.unlink()  # the killed iteration's transitions: redone
                     else:
-                        replay.add(**load_file(str(f)))
+                        replay.add(**_load(f, "; delete it and the checkpoints after it, or start a new run"))
+            best = state.get("best")
+            if best is not None:  # a kill between `last` and `best` moving: both as the state says
+                link(ckpts, "best", best["checkpoint"])
+                if (out / "evals" / f"iter-{best['iteration']:06d}.json").exists():
+                    shutil.copyfile(out / "evals" / f"iter-{best['iteration']:06d}.json", out / "eval.json")
+        else:
+            shutil.rmtree(buf_dir, ignore_errors=True)  # a start over in place: no stale transitions
         seeds = eval_seeds(out / "dataset", cfg.eval_episodes)
         from torch.utils.tensorboard import SummaryWriter
 
         tb = SummaryWriter(str(out / "tb"))
         kept = []
         if state is not None and (out / "metrics.csv").exists():
-            kept = [r for r in csv.DictReader(open(out / "metrics.csv")) if int(r["iteration"]) <= state["iteration"]]
-        metrics_file = open(out / "metrics.csv", "w", newline="")
+            with open(out / "metrics.csv", newline="") as f:
+                kept = [r for r in csv.DictReader(f) if int(r["iteration"]) <= state["iteration"]]
+        tmp = out / ".metrics.csv.tmp"  # the rows kept, replaced atomically, then appended to
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, METRICS)
+            w.writeheader()
+            w.writerows(kept)
+        os.replace(tmp, out / "metrics.csv")
+        metrics_file = open(out / "metrics.csv", "a", newline="")
         writer = csv.DictWriter(metrics_file, METRICS)
-        writer.writeheader()
-        writer.writerows(kept)
-        metrics_file.flush()
 
         def evaluate(k: int) -> dict:
             nonlocal eval_envs
@@ -247,22 +287,25 @@ def train(cfg: RLConfig) -> dict:
             name = f"{k:06d}"
             if not learner.finite():
                 raise NonFinite(f"iteration {k}: a network weight became non-finite; stopped, {ckpts / 'last'} is intact")
+            res = None
             if cfg.evaluates(k, last):
                 res = evaluate(k)
                 row["success_rate"] = res["success_rate"]
                 if st["best"] is None or res["success_rate"] > st["best"]["success_rate"]:
                     st["best"] = {"iteration": k, "checkpoint": name, "success_rate": res["success_rate"],
                                   "env_steps": st["env_steps"]}
-                    write_json_atomic(out / "eval.json", res)
+                else:
+                    res = None
             _save(ckpts, name, learner, {**config, "iteration": k}, st, gen)
-            if st["best"] is not None and st["best"]["checkpoint"] == name:
-                link(ckpts, "best", name)
             writer.writerow(_row(**row))
             metrics_file.flush()
             for key, v in row.items():
                 if key != "iteration" and isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)):
                     tb.add_scalar(f"rl/{key}", v, st["env_steps"])
             link(ckpts, "last", name)
+            if res is not None:  # a new best, once the iteration is whole (a resume re-links it from the state)
+                link(ckpts, "best", name)
+                write_json_atomic(out / "eval.json", res)
             prune_checkpoints(ckpts, cfg.keep_checkpoints, linked=("last", "best"))
             return row
 

@@ -21,7 +21,7 @@ def rows(run: Path) -> list[dict]:
 def dapg_run(ms3_demos, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("dapg") / "run"
     assert main(["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out), "--workers", "2",
-                 "--total-env-steps", "200", *TINY]) == 0
+                 "--total-env-steps", "200", "--keep-checkpoints", "5", *TINY]) == 0
     return out
 
 

@@ -50,12 +50,11 @@ def test_warm_start_then_iterations_with_a_decaying_demo_term(dapg_run):
     assert (cfg["algo"], cfg["control_mode"], cfg["obs_dim"], cfg["act_dim"]) == ("dapg", "pd_ee_delta_pose", 42, 7)
     # a gradient step changed the policy, and the normaliser moved with the rollouts
     ck = dapg_run / "checkpoints"
-    first = load_file(str(ck / "best" / "policy.safetensors")) if os.readlink(ck / "best") == "000000" else None
-    last = load_file(str(ck / "last" / "policy.safetensors"))
+    first, last = (load_file(str(ck / n / "policy.safetensors")) for n in ("000000", "last"))
     assert os.readlink(ck / "last") == "000002"
-    if first is not None:
-        assert any(not torch.equal(first[k], last[k]) for k in first)
     assert {"norm.mean", "norm.var", "log_std"} <= set(last)
+    assert any(not torch.equal(first[k], last[k]) for k in first if k.startswith("net."))
+    assert float(last["norm.count"]) > float(first["norm.count"])
     assert sorted(p.name for p in (dapg_run / "evals").iterdir()) == [f"iter-{k:06d}.json" for k in range(3)]
 
 
@@ -99,11 +98,14 @@ def test_kill_mid_run_then_resume_matches_an_uninterrupted_run(ms3_demos, tmp_pa
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)  # the trainer and its env processes, mid-run
     proc.wait()
-    assert last.is_symlink(), "the run never reached iteration 2"
+    assert last.is_symlink() and "000002" <= os.readlink(last) < "000004", "not killed mid-run"
     assert main(["dapg", "--out", str(killed), *common, "--resume"]) == 0
     a, b = rows(full), rows(killed)
     assert [(x["iteration"], x["env_steps"]) for x in a] == [(x["iteration"], x["env_steps"]) for x in b]
     assert os.readlink(killed / "checkpoints" / "last") == os.readlink(full / "checkpoints" / "last") == "000004"
+    # the resumed run continued the saved state: its normaliser has seen every step once, as the uninterrupted one
+    counts = [float(load_file(str(r / "checkpoints" / "last" / "policy.safetensors"))["norm.count"]) for r in (full, killed)]
+    assert counts[0] == pytest.approx(counts[1])
 
 
 @pytest.mark.parametrize("extra, message", [
@@ -151,6 +153,20 @@ def test_wrong_kind_of_build_and_a_run_folder_in_use_are_refused(dapg_run, sampl
     assert main(["dapg", "--task", "PickCube-v1", "--demos", demos, "--out", str(dapg_run), "--resume", "--workers", "2",
                  "--total-env-steps", "200", *TINY, "--hidden", "64"]) != 0
     assert "changed options (--hidden)" in capsys.readouterr().err
+    # a folder that is not a dapg run, and a dapg run killed before its first checkpoint (it starts over in place)
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "config.json").write_text(json.dumps({"epochs": 3}))
+    assert main(["dapg", "--task", "PickCube-v1", "--demos", demos, "--out", str(other), "--resume", "--no-progress"]) != 0
+    assert "no checkpoint to resume from" in capsys.readouterr().err
+    early = tmp_path / "early"
+    early.mkdir()
+    args = ["dapg", "--task", "PickCube-v1", "--demos", demos, "--out", str(early), "--workers", "1", *TINY,
+            "--total-env-steps", "100"]
+    (early / "config.json").write_text(json.dumps({**json.loads((dapg_run / "config.json").read_text()), "workers": 1,
+                                                   "total_env_steps": 100, "keep_checkpoints": 1}))
+    assert main([*args, "--resume"]) == 0
+    assert [int(r["iteration"]) for r in rows(early)] == [0, 1]
 
 
 def test_non_finite_weights_stop_the_run_with_the_last_checkpoint_intact(ms3_demos, tmp_path, capsys):
