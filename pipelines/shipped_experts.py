@@ -10,7 +10,6 @@ import json
 from pathlib import Path
 
 EXPERTS = Path(__file__).resolve().parents[1] / "experts"
-FAMILY = {"dapg": "dapg", "ppo": "dapg", "rlpd": "rlpd", "sac": "rlpd"}  # --algo -> the dpr.experts loader
 
 
 def expert_for(task: str) -> str | None:
@@ -18,4 +17,6 @@ def expert_for(task: str) -> str | None:
     cfg = EXPERTS / task / "config.json"
     if not cfg.is_file():
         return None
-    return f"{FAMILY[json.loads(cfg.read_text())['algo']]}:{EXPERTS / task}"
+    from dpr_models.rl.expert import family
+
+    return f"{family(json.loads(cfg.read_text())['algo'])}:{EXPERTS / task}"

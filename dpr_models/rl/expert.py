@@ -22,6 +22,11 @@ from .networks import GaussianPolicy
 FAMILIES = {"dapg": ("dapg", "ppo"), "rlpd": ("rlpd", "sac")}  # the prefix a run loads under, by its --algo
 
 
+def family(algo: str) -> str:
+    """The collect-demos prefix (dpr.experts loader) of a run made with --algo `algo`."""
+    return next(f for f, algos in FAMILIES.items() if algo in algos)
+
+
 def resolve(path: Path, which: str = "best") -> Path:
     """A checkpoint folder (policy.safetensors + config.json), or RUN/checkpoints/<which> (best falls back to last)."""
     path = Path(path)
@@ -51,12 +56,11 @@ class StateExpert:
     cameras: list[str] = []
     depth = False
 
-    def __init__(self, path: str | Path, family: str):
+    def __init__(self, path: str | Path, prefix: str):
         self.checkpoint = resolve(Path(path))
         self.policy, cfg = load_state_policy(self.checkpoint)
-        if cfg.get("algo") not in FAMILIES[family]:
-            other = next(f for f, algos in FAMILIES.items() if cfg.get("algo") in algos) if any(
-                cfg.get("algo") in a for a in FAMILIES.values()) else None
+        if cfg.get("algo") not in FAMILIES[prefix]:
+            other = family(cfg["algo"]) if any(cfg.get("algo") in a for a in FAMILIES.values()) else None
             raise ValueError(f"{self.checkpoint}: an {cfg.get('algo')} run" + (f"; load it as {other}:PATH" if other else ""))
         self.task, self.control_mode, self.algo = cfg["task"], cfg["control_mode"], cfg["algo"]
         self.obs_dim = int(cfg["obs_dim"])

@@ -47,8 +47,9 @@ def test_shipped_config_is_the_readme_command(expert):
 def test_collect_with_the_shipped_expert_keeps_successful_trajectories(expert, tmp_path):
     from dpr_data.loaders import demo_trajectories
     from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
+    from dpr_models.rl.expert import family as family_of
 
-    family = {"dapg": "dapg", "ppo": "dapg", "rlpd": "rlpd", "sac": "rlpd"}[json.loads((expert / "config.json").read_text())["algo"]]
+    family = family_of(json.loads((expert / "config.json").read_text())["algo"])
     m = collect_demos(CollectDemosConfig(task=expert.name, out=tmp_path, expert=f"{family}:{expert}", num_trajectories=3,
                                          image_size=32, max_episode_steps=100, progress=False))
     extra = m.model_extra
