@@ -108,7 +108,7 @@ def update(policy: GaussianPolicy, value: ValueNet, opt: torch.optim.Optimizer, 
             with torch.no_grad():
                 kl = ((ratio - 1) - (logp - logp0[idx])).mean().item()
             for k, v in (("pg_loss", pg), ("value_loss", v_loss), ("demo_loss", demo_loss), ("entropy", ent)):
-                stats[k] += float(v)
+                stats[k] += float(v.detach())
             stats["approx_kl"] += kl
             count += 1
             if cfg.target_kl and kl > cfg.target_kl:

@@ -85,7 +85,7 @@ class SAC:
             if demo is not None and demo_weight > 0:
                 demo_loss = pi.demo_loss(demo["obs"].to(dev), demo["actions"].to(dev))
                 loss = loss + demo_weight * demo_loss
-                stats["demo_loss"] = float(demo_loss)
+                stats["demo_loss"] = float(demo_loss.detach())
             self.actor_opt.zero_grad(set_to_none=True)
             loss.backward()
             self.actor_opt.step()
@@ -94,7 +94,7 @@ class SAC:
             self.alpha_opt.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_opt.step()
-            stats.update(actor_loss=float(actor_loss), entropy=float(-logp.mean()))
+            stats.update(actor_loss=float(actor_loss.detach()), entropy=float(-logp.detach().mean()))
         with torch.no_grad():
             for p, pt in zip(self.q.parameters(), self.q_target.parameters()):
                 pt.lerp_(p, cfg.tau)
