@@ -13,10 +13,10 @@ from ..errors import DprDataError as DataError  # what a bad path or manifest ra
 from .bc import bc_loader
 from .decode import DecodeError, decode_member
 from .device import FinishViews
-from .online import OnlineObservations, check_task, make_state_env
+from .online import OnlineObservations, check_action_size, check_task, make_state_env
 from .pretrain import pretrain_loader
 from .stream import ShardLoader
 from .trajectories import DemoTrajectories, DemoTrajectory, demo_trajectories
 
-__all__ = ["bc_loader", "FinishViews", "OnlineObservations", "pretrain_loader", "ShardLoader", "decode_member", "DecodeError", "DataError",
+__all__ = ["bc_loader", "check_action_size", "FinishViews", "OnlineObservations", "pretrain_loader", "ShardLoader", "decode_member", "DecodeError", "DataError",
            "demo_trajectories", "DemoTrajectories", "DemoTrajectory", "make_state_env", "check_task"]

@@ -23,6 +23,7 @@ import torch
 
 from ..errors import DprDataError
 from ..maniskill.observations import camera_images, flatten, proprio_groups
+from ..maniskill.runtime import check_action_size  # noqa: F401  (re-exported for the trainers)
 from ..shards.manifest import INDEX_NAME, read_manifest
 from .bc import BCTransform, read_stats
 

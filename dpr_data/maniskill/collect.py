@@ -134,12 +134,15 @@ def _build_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None
         torch.set_num_threads(1)  # one env process per core: the policy must not take the others
         from .experts.policy import load_expert
         from .rollout import GOALS, ROBOT, StepRecorder
-        from .runtime import make_env
+        from .runtime import check_action_size, make_env
 
         env = make_env(cfg.task, robot_uids=ROBOT, max_episode_steps=cfg.max_episode_steps,
                        obs_mode="rgbd" if cfg.depth else "rgb", control_mode=cfg.control_mode,
                        sensor_configs=dict(width=cfg.image_size, height=cfg.image_size, shader_pack=cfg.shader))
-        _ENVS = (load_expert(cfg.policy_path, cfg.expert_name), StepRecorder(env, GOALS.get(cfg.task)))
+        expert = load_expert(cfg.policy_path, cfg.expert_name)
+        if getattr(expert, "action_dim", None) is not None:
+            check_action_size(env, expert.action_dim, f"--expert {cfg.expert}")
+        _ENVS = (expert, StepRecorder(env, GOALS.get(cfg.task)))
         return
     from .experts.motion_planning import ActionRecorder
     from .rollout import RenderEnvs

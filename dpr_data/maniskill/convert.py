@@ -24,6 +24,7 @@ from tyro.conf import Positional
 from ..errors import ConfigError, SourceError
 from ..shards.manifest import Manifest, write_manifest
 from ..shards.output_dir import prepare_output
+from .crosscheck import check_file
 from .observations import camera_images, proprio_groups, task_goal
 from .output import KIND, STAGING, StagedTrajectory, clear_task_output, load_staged, stage_trajectory, write_task_output
 from .trajectory import Trajectory, check_finite_actions
@@ -159,11 +160,13 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
             raise SourceError(f"{path}: no trajectories")
         first = h5[f"traj_{episodes[0]['episode_id']}"]
         observed = "obs" in first and len(first["obs"]) > 0  # motion-planning files have an empty obs group
+        # bad input is refused before OUT is touched: a json that does not describe its h5, then each trajectory
+        check_file(h5, env_info, episodes, path, observed, whole_file=not cfg.count)
         if not observed and file_mode != "pd_joint_pos":
             raise SourceError(f"{path}: has no observations and its actions are in {file_mode}; only pd_joint_pos "
                               f"files (motion planning) are replayed here")
         control_mode = file_mode if observed else cfg.control_mode
-        _preflight(h5, episodes, observed, task, cfg.depth, path)  # bad input is refused before OUT is touched
+        _preflight(h5, episodes, observed, task, cfg.depth, path)
         out = Path(cfg.out) / task
         old = prepare_output(out, KIND, cfg.output_config(), cfg.overwrite, clear_task_output)
         if old is not None and old.complete:

@@ -50,6 +50,19 @@ def check_task(task: str) -> None:
             )
 
 
+def check_action_size(env, action_dim: int, where: str) -> None:
+    """One line (SimulatorError) unless the env (single or batched, gymnasium or ManiSkill) takes `action_dim`-D actions:
+    checked before a rollout, so a policy of another control mode or robot fails up front, not 30 frames deep."""
+    import numpy as np
+
+    space = getattr(env.unwrapped, "single_action_space", None) or getattr(env, "single_action_space", None) \
+        or env.action_space
+    got = int(np.prod(space.shape))
+    if got != int(action_dim):
+        raise SimulatorError(f"{where}: the policy outputs {action_dim}-D actions, but the env takes {got}-D actions "
+                            "(another control mode or robot?)")
+
+
 def make_env(task: str, **kwargs):
     """gym.make on the CPU backend, with SAPIEN's driver failure turned into one clear line."""
     check_task(task)

@@ -30,7 +30,7 @@ import torch
 from safetensors.torch import load_file
 from tqdm import tqdm
 
-from dpr_data.loaders import OnlineObservations
+from dpr_data.loaders import OnlineObservations, check_action_size
 
 from ..devices import resolve_device, to_device
 from ..policy.config import PolicyConfig
@@ -84,6 +84,7 @@ def write_video(path: Path, frames: list[np.ndarray], fmt: str, fps: int = 20) -
 def run_episodes(policy: BCPolicy, obs: OnlineObservations, env, seeds: list[int], device: torch.device,
                  record: set[int] = frozenset(), bar: tqdm | None = None) -> tuple[list[dict], dict[int, list]]:
     """Roll the policy out from each seed (a batch of len(seeds) envs when the env is batched, else one by one)."""
+    check_action_size(env, policy.spec["action_dim"], str(obs.root))
     n_env = int(getattr(env.unwrapped, "num_envs", 1))
     horizon = obs.max_steps(env)
     results, videos = [], {}

@@ -28,6 +28,7 @@ class BCExpert:
         self.image_size = int(self.obs.extra["image_size"])
         self.cameras = list(self.obs.transform.cameras)
         self.depth = self.obs.transform.depth
+        self.action_dim = int(cfg["spec"]["action_dim"])
 
     def act(self, obs, env) -> np.ndarray:
         b = to_device(self.obs.batch(obs, env), self.device)

@@ -15,6 +15,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file
 
+from dpr_data.loaders import DataError
+
 from .envs import make_envs, state_obs
 from .evaluate import eval_seeds, run_eval
 from .networks import GaussianPolicy
@@ -63,7 +65,7 @@ class StateExpert:
             other = family(cfg["algo"]) if any(cfg.get("algo") in a for a in FAMILIES.values()) else None
             raise ValueError(f"{self.checkpoint}: an {cfg.get('algo')} run" + (f"; load it as {other}:PATH" if other else ""))
         self.task, self.control_mode, self.algo = cfg["task"], cfg["control_mode"], cfg["algo"]
-        self.obs_dim = int(cfg["obs_dim"])
+        self.obs_dim, self.action_dim = int(cfg["obs_dim"]), int(cfg["act_dim"])
 
     def act(self, obs, env) -> np.ndarray:
         s = state_obs(env)
@@ -96,6 +98,9 @@ def evaluate_run(cmd) -> tuple[dict, Path]:
     n = opts.workers if opts.sim_backend == "physx_cpu" else opts.episodes
     envs = make_envs(cfg["task"], cfg["control_mode"], horizon, n, opts.sim_backend, device)
     try:
+        if envs.act_dim != int(cfg["act_dim"]):
+            raise DataError(f"{ckpt}: the policy outputs {cfg['act_dim']}-D actions, but {cfg['task']} in "
+                            f"{cfg['control_mode']} takes {envs.act_dim}-D actions")
         torch.set_num_threads(1)
         res = run_eval(policy.to(device), envs, seeds, device, horizon, cmd.progress, desc=f"eval {cfg['task']}")
     finally:

@@ -10,6 +10,7 @@ state experts of `dpr-train dapg`); `--expert NAME:PATH` calls loader NAME with 
     shader: str | None       the camera shader pack of its training images (None: any)
     cameras: list[str]       the views it reads (a subset of the env's; empty for a state expert)
     depth: bool              whether it reads depth (the recording env then renders rgbd)
+    action_dim: int          (optional) the width of its actions, checked against the recording env's up front
     act(obs, env) -> (a,)    one action from the env's raw (batched) observation (a state expert reads the
                              simulator's state from `env` instead)
 

@@ -120,7 +120,7 @@ def test_missing_keys_mismatched_lengths_and_nan_actions(tmp_path):
 
 def _soft_body(dst: Path, task: str, target) -> Path:
     """The MS2 fixture reshaped into a ManiSkill 2 soft-body layout: `target` instead of goal_pos, one camera,
-    and for the bucket tasks (Fill, Excavate) a 7-joint arm without gripper joints."""
+    and for the bucket tasks (Fill, Excavate) a 7-joint arm without gripper joints (so 6-D pd_ee_delta_pose actions)."""
     dst.mkdir(parents=True, exist_ok=True)
     p = dst / f"{task}.rgbd.pd_ee_delta_pose.h5"
     shutil.copy(MS2, p)
@@ -137,6 +137,9 @@ def _soft_body(dst: Path, task: str, target) -> Path:
                     v = g[f"agent/{q}"][()][:, :7]
                     del g[f"agent/{q}"]
                     g[f"agent/{q}"] = v
+                a = f[k]["actions"][()][:, :6]
+                del f[k]["actions"]
+                f[k]["actions"] = a
     return p
 
 
@@ -193,3 +196,49 @@ def test_bad_input_never_touches_the_output(tmp_path):
     p.with_suffix(".json").write_text(json.dumps(js))
     with pytest.raises(SourceError, match=r"episodes\[0\] has no integer episode_id"):
         convert(p, tmp_path / "fresh")
+
+
+def _edit_json(p: Path, edit) -> None:
+    js = json.loads(p.with_suffix(".json").read_text())
+    edit(js)
+    p.with_suffix(".json").write_text(json.dumps(js))
+
+
+def _swap_json(p: Path, other: Path) -> None:
+    shutil.copy(other.with_suffix(".json"), p.with_suffix(".json"))
+
+
+def _kw(js, **kw):
+    js["env_info"]["env_kwargs"].update(kw)
+
+
+@pytest.mark.parametrize("fixture,damage,message", [
+    # the issue's example: a ManiSkill 3 rgb file's h5 beside the motion-planning json it was replayed from
+    (MS3, lambda p: _swap_json(p, MS3_PLAN), r"says obs_mode 'none', but .*traj_0 has observations"),
+    (MS3_PLAN, lambda p: _swap_json(p, MS3), r"says obs_mode 'rgb', but .*traj_0 has no observations"),
+    (MS3, lambda p: _edit_json(p, lambda js: (_kw(js, control_mode="pd_joint_pos"),
+                                             [e.update(control_mode="pd_joint_pos") for e in js["episodes"]])),
+     r"control mode pd_joint_pos, whose actions are 8-D for PickCube-v1's default robot, but .* has 7-D actions"),
+    (MS2, lambda p: _edit_json(p, lambda js: _kw(js, control_mode="pd_ee_delta_pos")),
+     r"control mode pd_ee_delta_pos, whose actions are 4-D for a 9-joint Panda, but .* has 7-D actions"),
+    (MS3, lambda p: _edit_json(p, lambda js: js["episodes"][3].update(elapsed_steps=60)),
+     r"says traj_3 has 60 steps, .* has \d+ actions"),
+    (MS2, lambda p: _edit_json(p, lambda js: js["episodes"][1].update(elapsed_steps=81)),
+     r"says traj_1 has 81 steps, .* has 80 actions"),
+    (MS3, lambda p: _edit_json(p, lambda js: js["episodes"].pop()), r"lists 4 episodes, but .* also has traj_4"),
+    (MS3, lambda p: _edit_json(p, lambda js: js["episodes"][1].update(episode_id=0)), r"lists episode 0 more than once"),
+    (MS3, lambda p: _edit_json(p, lambda js: js["env_info"].update(env_id="StackCube-v1")),
+     r"says env StackCube-v1 .*whose actors are \['cubeA', 'cubeB', 'table-workspace'\], but .* records"),
+    (MS3_PLAN, lambda p: _edit_json(p, lambda js: js["env_info"].update(env_id="PushCube-v1")),
+     r"says env PushCube-v1 .*whose actors are .* but .* records"),
+    (MS3, lambda p: _edit_json(p, lambda js: _kw(js, robot_uids="panda_wristcam")),
+     r"whose articulations are \['panda_wristcam'\], but .* records \['panda'\]"),
+])
+def test_a_json_that_does_not_describe_its_h5_is_refused(fixture, damage, message, tmp_path):
+    """Everything the json claims that the h5 or the simulator can confirm is checked before OUT is touched."""
+    p = _copy(fixture, tmp_path)
+    damage(p)
+    with pytest.raises(SourceError, match=message) as e:
+        convert(p, tmp_path / "out")
+    assert "\n" not in str(e.value) and str(p.with_suffix(".json")) in str(e.value)
+    assert not (tmp_path / "out").exists()

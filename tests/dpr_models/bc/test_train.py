@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 
+import pytest
 from safetensors.torch import load_file
 
+from dpr_data.errors import DprDataError
 from dpr_data.loaders import OnlineObservations
 from dpr_models.bc.config import EvalOptions
 from dpr_models.bc.evaluate import evaluate_checkpoint
@@ -81,3 +84,20 @@ def test_bad_input_is_one_line(demos, tmp_path, capsys):
     assert "without depth" in capsys.readouterr().err
     assert main(["eval", "--policy", str(tmp_path / "nothing")]) == 1
     assert "no bc checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("mode,width", [("pd_joint_pos", 8), ("pd_ee_delta_pos", 4)])
+def test_eval_refuses_a_policy_whose_action_size_is_not_the_envs(run, demos, mode, width, tmp_path, capsys):
+    """Demos that claim another control mode: the env takes other actions than the policy makes, said up front."""
+    other = tmp_path / "demos"
+    shutil.copytree(demos, other)
+    m = json.loads((other / "manifest.json").read_text())
+    m["control_mode"] = mode
+    (other / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DprDataError, match=f"the policy outputs 7-D actions, but the env takes {width}-D actions"):
+        evaluate_checkpoint(run / "checkpoints" / "last", other, EvalOptions(episodes=1, max_episode_steps=2), "cpu",
+                            None, False)
+    assert main(["eval", "--policy", str(run), "--demos", str(other), "--episodes", "1", "--no-progress",
+                 "--out", str(tmp_path / "e.json")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{width}-D actions" in err[0] and not (tmp_path / "e.json").exists()

@@ -1,0 +1,163 @@
+"""What a trajectory file's .json claims, checked against its .h5 and, for ManiSkill 3 tasks, the simulator.
+
+A .json beside the wrong .h5 (both are called trajectory.*, and a replay writes a new pair next to the old) would
+otherwise convert with wrong labels: the control mode, the observation mode, the task. Checked before anything
+is written:
+- episode ids: every id the json lists is a traj_N group, ids are unique, and the h5 has no group the json omits;
+- lengths: each episode's elapsed_steps equals its number of actions;
+- observation mode: obs_mode "none" means no observations in the h5, any other mode means there are some, and a
+  camera mode (rgb, rgbd, depth, sensor_data) means camera images;
+- action dimension: one width for the whole file, equal to the action space of the json's control mode and robot
+  (from the simulator for ManiSkill 3 tasks, else from the control mode's name and the robot's joint count);
+- the task (ManiSkill 3): the h5's env_states actors and articulation, and its obs/agent and obs/extra entries
+  and widths, are those of env_id's simulator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from ..errors import SourceError
+from .observations import ARM_JOINTS
+
+CAMERA_MODES = ("rgb", "depth", "sensor_data", "segmentation", "albedo", "normal")
+
+
+@dataclass(frozen=True)
+class SimLayout:
+    """What the simulator says a file of this task, control mode and robot holds."""
+
+    action_dim: int
+    agent: dict[str, int]  # entry -> width
+    extra: dict[str, int]  # entry -> width, in state_dict mode (a superset of the other modes' entries)
+    actors: set[str]
+    articulations: set[str]
+
+
+def _width(shape: tuple) -> int:
+    """Values per step of an array with time (or the batch) first."""
+    return int(np.prod(shape[1:])) if len(shape) else 1
+
+
+def sim_layout(task: str, control_mode: str, robot: str | None) -> SimLayout | None:
+    """The simulator's layout, or None where this ManiSkill cannot make the task (a ManiSkill 2 id, missing assets)."""
+    from .runtime import SimulatorError, check_task, make_env
+
+    try:
+        check_task(task)
+    except SimulatorError:
+        return None
+    kw = dict(obs_mode="state_dict", control_mode=control_mode)
+    if robot:
+        kw["robot_uids"] = robot
+    env = make_env(task, **kw)
+    try:
+        obs, _ = env.reset(seed=0)
+        state = env.unwrapped.get_state_dict()
+        tree = {k: {n: _width(tuple(v.shape)) for n, v in obs[k].items()} for k in ("agent", "extra")}
+        return SimLayout(action_dim=int(np.prod(env.action_space.shape)), agent=tree["agent"], extra=tree["extra"],
+                         actors=set(state.get("actors", {})), articulations=set(state.get("articulations", {})))
+    finally:
+        env.close()
+
+
+def action_dim_from_name(control_mode: str, qpos_width: int) -> int | None:
+    """The action width of a Panda-family arm (7 joints, with or without 2 gripper fingers) in `control_mode`,
+    from the mode's name; None for a robot or mode this rule does not know."""
+    if qpos_width not in (ARM_JOINTS, ARM_JOINTS + 2):
+        return None
+    gripper = int(qpos_width > ARM_JOINTS)
+    mode = control_mode.removeprefix("pd_")
+    if mode.startswith("joint"):
+        return ARM_JOINTS * (2 if mode.endswith("pos_vel") else 1) + gripper
+    if mode in ("ee_delta_pos", "ee_target_delta_pos"):
+        return 3 + gripper
+    if mode in ("ee_delta_pose", "ee_target_delta_pose", "ee_pose"):
+        return 6 + gripper
+    return None
+
+
+def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, observed: bool, whole_file: bool,
+               simulator: bool = True) -> None:
+    """One SourceError line if the json (`env_info`, `episodes`) does not describe the h5 at `path`.
+    `whole_file`: every episode of the json is converted (not --count), so the h5 must have no others."""
+    js = path.with_suffix(".json")
+    ids = [int(ep["episode_id"]) for ep in episodes]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        raise SourceError(f"{js}: lists episode {dup[0]} more than once")
+    if whole_file:
+        extra = sorted(set(h5) - {f"traj_{i}" for i in ids}, key=lambda k: (len(k), k))
+        if extra:
+            raise SourceError(f"{js}: lists {len(ids)} episodes, but {path} also has {extra[0]} "
+                              f"({len(extra)} group(s) the json does not describe)")
+    kwargs = env_info.get("env_kwargs") or {}
+    obs_mode = kwargs.get("obs_mode")
+    dims = set()
+    for ep in episodes:
+        g = h5[f"traj_{ep['episode_id']}"]
+        where = f"{path}:traj_{ep['episode_id']}"
+        if "actions" not in g:
+            raise SourceError(f"{where}: missing 'actions'")
+        shape = g["actions"].shape
+        if len(shape) != 2:
+            raise SourceError(f"{where}: actions have shape {shape}, expected (steps, action_dim)")
+        steps = ep.get("elapsed_steps")
+        if isinstance(steps, int) and steps != shape[0]:
+            raise SourceError(f"{js}: says traj_{ep['episode_id']} has {steps} steps, {path} has {shape[0]} actions")
+        dims.add(shape[1])
+    if len(dims) > 1:
+        raise SourceError(f"{path}: trajectories have different action widths {sorted(dims)}")
+    first_id = episodes[0]["episode_id"]
+    first = h5[f"traj_{first_id}"]
+    if obs_mode is not None:
+        if obs_mode == "none" and observed:
+            raise SourceError(f"{js}: says obs_mode 'none', but {path}:traj_{first_id} has observations "
+                              "(is this json another file's?)")
+        if obs_mode != "none" and not observed:
+            raise SourceError(f"{js}: says obs_mode {obs_mode!r}, but {path}:traj_{first_id} has no observations")
+        cams = observed and ("sensor_data" in first["obs"] or "image" in first["obs"])
+        if any(m in obs_mode for m in CAMERA_MODES) and observed and not cams:
+            raise SourceError(f"{js}: says obs_mode {obs_mode!r}, but {path}:traj_{first_id} has no camera images")
+    control_mode = kwargs.get("control_mode") or episodes[0].get("control_mode")
+    if not control_mode:
+        return
+    (dim,) = dims
+    task, robot = env_info.get("env_id"), kwargs.get("robot_uids")
+    layout = sim_layout(task, control_mode, robot if isinstance(robot, str) else None) if simulator else None
+    who = f"{task}'s {robot or 'default robot'}"
+    if layout is None:
+        qpos = first["obs/agent/qpos"].shape if observed and "agent/qpos" in first["obs"] else None
+        expected = action_dim_from_name(control_mode, qpos[1]) if qpos and len(qpos) == 2 else None
+        if expected is not None and expected != dim:
+            raise SourceError(f"{js}: says control mode {control_mode}, whose actions are {expected}-D for a "
+                              f"{qpos[1]}-joint Panda, but {path} has {dim}-D actions")
+        return
+    if layout.action_dim != dim:
+        raise SourceError(f"{js}: says control mode {control_mode}, whose actions are {layout.action_dim}-D for "
+                          f"{who}, but {path} has {dim}-D actions")
+    states = first.get("env_states")
+    if isinstance(states, h5py.Group):
+        for kind, names in (("actors", layout.actors), ("articulations", layout.articulations)):
+            got = set(states[kind]) if kind in states else set()
+            if got and got != names:
+                raise SourceError(f"{js}: says env {task} ({who}), whose {kind} are {sorted(names)}, but "
+                                  f"{path}:traj_{first_id} records {sorted(got)}")
+    if observed:
+        for part in ("agent", "extra"):
+            if part not in first["obs"]:
+                continue
+            sim = getattr(layout, part)
+            for name, d in first["obs"][part].items():
+                if not isinstance(d, h5py.Dataset):
+                    continue
+                if name not in sim:
+                    raise SourceError(f"{js}: says env {task}, which has no obs/{part}/{name}, but "
+                                      f"{path}:traj_{first_id} has one")
+                if _width(d.shape) != sim[name]:
+                    raise SourceError(f"{js}: says env {task} ({who}), whose obs/{part}/{name} is {sim[name]} wide, "
+                                      f"but {path}:traj_{first_id} has width {_width(d.shape)}")
