@@ -65,13 +65,15 @@ def save_checkpoint(directory: Path, model: torch.nn.Module, encoder: torch.nn.M
 
 
 def prune_checkpoints(ckpts: Path, newest: int | None = 0, linked: tuple[str, ...] = ("last",)) -> None:
-    """Delete checkpoint folders under `ckpts` except the `newest` newest (by name; None keeps all) and those the
-    links `linked` point at. Hidden (in-progress) folders are left alone."""
+    """Delete checkpoint folders under `ckpts` except the `newest` newest (by step name; None keeps all, 0 none) and
+    those the links `linked` point at. Hidden (in-progress) folders are left alone."""
     if newest is None:
         return
     keep = {os.readlink(ckpts / n) for n in linked if (ckpts / n).is_symlink()}
-    steps = sorted(d for d in ckpts.iterdir() if d.is_dir() and not d.is_symlink() and not d.name.startswith("."))
-    keep |= {d.name for d in steps[len(steps) - newest:]} if newest else set()
+    steps = sorted((d for d in ckpts.iterdir() if d.is_dir() and not d.is_symlink() and not d.name.startswith(".")),
+                   key=lambda d: (len(d.name), d.name))  # step numbers past their zero padding still sort last
+    if newest > 0:
+        keep |= {d.name for d in steps[-newest:]}  # all of them while there are fewer than `newest`
     for d in steps:
         if d.name not in keep:
             shutil.rmtree(d)
