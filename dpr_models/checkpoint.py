@@ -19,6 +19,20 @@ import torch
 from safetensors.torch import load_file, save_file
 
 
+def resume_mismatch(saved: dict, now: dict, resumable: tuple[str, ...] = (), paths: tuple[str, ...] = ()) -> list[str]:
+    """The options of `now` that differ from a run's saved config.json, as `--flag NOW (the run has SAVED)`:
+    those outside `resumable` (what a resume may change) and `out` (a run folder may move). Options in `paths` are
+    compared as places (dpr_data.loaders.location): the same folder spelt relatively, from another working
+    directory or as a file:// URL is the same; another folder is not."""
+    from dpr_data.loaders import location
+
+    def norm(k, v):
+        return location(v) if k in paths and isinstance(v, str) and v else v
+
+    return [f"--{k.replace('_', '-')} {now[k]} (the run has {saved[k]})" for k in sorted(now)
+            if k not in (*resumable, "out") and k in saved and norm(k, saved[k]) != norm(k, now[k])]
+
+
 def _contiguous(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v.detach().contiguous().cpu() for k, v in d.items()}
 

@@ -17,6 +17,23 @@ from typing import IO
 from ..shards.manifest import MANIFEST_NAME, Manifest, parse_manifest
 
 
+def location(path: str | os.PathLike) -> str:
+    """A folder or fsspec URL in one canonical form, to tell whether two spellings name the same place: a local
+    path made absolute and resolved (symlinks, `..`, the working directory), `file://` URLs as local paths, other
+    URLs with the scheme lower-cased and repeated or trailing slashes removed."""
+    s = os.fspath(path)
+    if "://" in s:
+        from fsspec.core import split_protocol
+
+        protocol, rest = split_protocol(s)
+        protocol = (protocol or "").lower()
+        if protocol not in ("file", "local"):
+            parts = [p for p in rest.split("/") if p not in ("", ".")]
+            return f"{protocol}://" + "/".join(parts)
+        s = rest
+    return str(Path(s).expanduser().resolve())
+
+
 class ShardRoot:
     def __init__(self, path: str | os.PathLike | ShardRoot):
         if isinstance(path, ShardRoot):

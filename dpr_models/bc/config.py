@@ -41,6 +41,10 @@ class EvalOptions:
             raise ValueError("--max-episode-steps and --save-videos must be >= 0")
 
 
+# what a --resume may change: how the run executes, not what it computes
+RESUMABLE = ("resume", "progress", "device", "num_workers")
+
+
 @dataclass(frozen=True)
 class BCConfig:
     """Finetune a BC policy on collect-demos / convert-demos shards, evaluating it online in ManiSkill."""
@@ -91,8 +95,10 @@ class BCConfig:
 
     def to_json(self) -> dict:
         d = asdict(self)
+        from dpr_data.loaders import location
+
         d["policy"] = self.policy.to_json()
-        return {k: str(v) if isinstance(v, Path) else v for k, v in d.items()}
+        return {k: location(v) if isinstance(v, Path) else v for k, v in d.items()}
 
 
 @dataclass(frozen=True)

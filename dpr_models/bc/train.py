@@ -29,13 +29,14 @@ from ..checkpoint import (
     link,
     load_checkpoint,
     prune_checkpoints,
+    resume_mismatch,
     save_checkpoint,
     write_json_atomic,
 )
 from ..devices import resolve_device, to_device
 from ..optim.schedules import cosine_lr
 from ..policy.policy import BCPolicy, build_policy
-from .config import BCConfig
+from .config import RESUMABLE, BCConfig
 from .evaluate import evaluate_checkpoint
 
 log = logging.getLogger(__name__)
@@ -87,6 +88,10 @@ def train(cfg: BCConfig) -> dict:
     if cfg.resume:
         if not (ckpts / "last").exists():
             raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
+        saved = json.loads((ckpts / "last" / "config.json").read_text())
+        changed = resume_mismatch(saved, config, RESUMABLE, paths=("demos",))
+        if changed:
+            raise ValueError(f"{out}: --resume with other options than the run's: {'; '.join(changed)}")
         state = load_checkpoint(ckpts / "last", policy, optimizer)
         start, step, best = state["epoch"] + 1, state["step"], state.get("best")
     elif (ckpts / "last").exists():

@@ -101,10 +101,12 @@ class PretrainConfig:
 
     def resume_mismatch(self, saved: dict) -> list[str]:
         """The options that differ from a run's saved config.json (those outside RESUMABLE)."""
-        now = self.to_json()
-        return [f"--{k.replace('_', '-')} {now[k]} (the run has {saved[k]})" for k in sorted(now)
-                if k not in self.RESUMABLE and k in saved and saved[k] != now[k]]
+        from ..checkpoint import resume_mismatch
+
+        return resume_mismatch(saved, self.to_json(), self.RESUMABLE, paths=("data",))
 
     def to_json(self) -> dict:
+        from dpr_data.loaders import location
+
         d = asdict(self)
-        return {k: str(v) if isinstance(v, Path) else v for k, v in d.items()}
+        return {k: location(v) if isinstance(v, Path) else v for k, v in d.items()}  # where the run really read

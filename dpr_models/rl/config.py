@@ -167,4 +167,6 @@ class RLConfig:
         return self.eval_every > 0 and (iteration == 0 or last or iteration % self.eval_every == 0)
 
     def to_json(self) -> dict:
-        return {k: str(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}
+        from dpr_data.loaders import location
+
+        return {k: location(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}

@@ -29,7 +29,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from ..checkpoint import keep_dataset_metadata, link, prune_checkpoints, write_json_atomic
+from ..checkpoint import keep_dataset_metadata, link, prune_checkpoints, resume_mismatch, write_json_atomic
 from ..devices import resolve_device
 from . import ppo
 from .config import RESUMABLE, RLConfig
@@ -151,17 +151,10 @@ def _load(path: Path, hint: str = "") -> dict[str, torch.Tensor]:
 
 def _check_resume(saved: dict, now: dict, where: Path) -> None:
     """Options that must match on --resume (the run folder itself may have moved: `out` is not compared)."""
-    changed = [k for k in now if k not in (*RESUMABLE, "out") and k in saved and _norm(saved[k], k) != _norm(now[k], k)]
+    changed = resume_mismatch(saved, now, RESUMABLE, paths=("demos",))
     if changed:
-        flags = ", ".join("--" + k.replace("_", "-") for k in changed)
-        raise ValueError(f"{where}: --resume with changed options ({flags}); rerun with the run's options or choose "
-                         "another --out")
-
-
-def _norm(v, key: str):
-    if key == "demos" and isinstance(v, str) and "://" not in v:
-        return str(Path(v).resolve())
-    return v
+        raise ValueError(f"{where}: --resume with changed options ({'; '.join(changed)}); rerun with the run's options "
+                         "or choose another --out")
 
 
 def _save(ckpts: Path, name: str, learner: Learner, config: dict, state: dict, gen: torch.Generator) -> Path:

@@ -52,3 +52,28 @@ def test_none_keeps_all_zero_keeps_only_linked_and_steps_past_the_padding_sort_l
     assert _folders(ckpts) == ["100000000", "99999999"] and (ckpts / ".00000007.tmp").is_dir()
     prune_checkpoints(ckpts, 0, linked=("last",))
     assert _folders(ckpts) == ["100000000"]
+
+
+def test_location_names_one_place_one_way(tmp_path, monkeypatch):
+    from dpr_data.loaders import location
+
+    (tmp_path / "data").mkdir()
+    (tmp_path / "alias").symlink_to(tmp_path / "data")
+    monkeypatch.chdir(tmp_path)
+    same = [tmp_path / "data", "data", "./data/", "alias", f"{tmp_path}/x/../data", f"file://{tmp_path}/data"]
+    assert {location(p) for p in same} == {str((tmp_path / "data").resolve())}
+    assert location("data") != location("other")
+    assert location("s3://bucket//shards/") == location("S3://bucket/shards") == "s3://bucket/shards"
+    assert location("s3://bucket/shards") != location("gs://bucket/shards") != location("s3://bucket/other")
+
+
+def test_resume_mismatch_compares_places_and_keeps_refusing_another_folder(tmp_path, monkeypatch):
+    from dpr_models.checkpoint import resume_mismatch
+
+    (tmp_path / "d").mkdir()
+    monkeypatch.chdir(tmp_path)
+    saved = {"data": str(tmp_path / "d"), "out": "/old/place", "lr": 0.1, "progress": True}
+    assert resume_mismatch(saved, {**saved, "data": "d", "out": "elsewhere", "progress": False}, ("progress",),
+                           paths=("data",)) == []
+    assert resume_mismatch(saved, {**saved, "data": "e"}, paths=("data",)) == [f"--data e (the run has {tmp_path / 'd'})"]
+    assert resume_mismatch(saved, {**saved, "lr": 0.2}) == ["--lr 0.2 (the run has 0.1)"]

@@ -101,3 +101,17 @@ def test_eval_refuses_a_policy_whose_action_size_is_not_the_envs(run, demos, mod
                  "--out", str(tmp_path / "e.json")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and f"{width}-D actions" in err[0] and not (tmp_path / "e.json").exists()
+
+
+def test_resume_from_another_working_directory_and_refusing_other_demos(run, demos, tmp_path, monkeypatch, capsys):
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy, symlinks=True)
+    monkeypatch.chdir(demos.parent)
+    args = ["bc", "--out", str(copy), *FAST, "--eval-every", "2", "--episodes", "2", "--max-episode-steps", "4",
+            "--resume"]
+    assert main(["bc", "--demos", demos.name, *args[1:]]) == 0  # the same demos, spelt relatively: nothing to redo
+    other = tmp_path / "other"
+    shutil.copytree(demos, other)
+    assert main(["bc", "--demos", str(other), *args[1:]]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--demos" in err[0] and "the run has" in err[0]

@@ -109,3 +109,16 @@ def test_bad_options_are_one_line_errors(tmp_path):
     if not torch.cuda.is_available():
         assert main([*base, "--device", "cuda"]) == 1
     assert not (tmp_path / "r").exists()
+
+
+def test_resume_from_another_working_directory_with_a_relative_path(shards, tmp_path, monkeypatch):
+    import shutil
+
+    train(cfg(shards, tmp_path / "r", max_steps=2))
+    monkeypatch.chdir(shards.parent)
+    train(cfg(Path(shards.name), tmp_path / "r", resume=True, max_steps=4))  # the same folder, spelt relatively
+    assert [int(r["step"]) for r in metrics(tmp_path / "r")] == [1, 2, 3, 4]
+    other = tmp_path / "copy"
+    shutil.copytree(shards, other)
+    with pytest.raises(ValueError, match=r"--data .*copy \(the run has .*shards\)"):
+        train(cfg(other, tmp_path / "r", resume=True))

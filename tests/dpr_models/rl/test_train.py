@@ -152,7 +152,7 @@ def test_wrong_kind_of_build_and_a_run_folder_in_use_are_refused(dapg_run, sampl
     assert "pass --resume" in capsys.readouterr().err
     assert main(["dapg", "--task", "PickCube-v1", "--demos", demos, "--out", str(dapg_run), "--resume", "--workers", "2",
                  "--total-env-steps", "200", *TINY, "--hidden", "64"]) != 0
-    assert "changed options (--hidden)" in capsys.readouterr().err
+    assert "changed options (--hidden 64 (the run has " in capsys.readouterr().err
     # a folder that is not a dapg run, and a dapg run killed before its first checkpoint (it starts over in place)
     other = tmp_path / "other"
     other.mkdir()
@@ -188,3 +188,22 @@ def test_non_finite_weights_stop_the_run_with_the_last_checkpoint_intact(ms3_dem
     assert (out / "checkpoints" / "last").resolve() == before
     assert {p.name: p.read_bytes() for p in before.iterdir()} == snapshot
     assert [int(r["iteration"]) for r in rows(out)] == [0, 1]
+
+
+def test_resume_from_another_working_directory_and_refusing_other_demos(dapg_run, ms3_demos, tmp_path, monkeypatch,
+                                                                        capsys):
+    import shutil
+
+    copy = tmp_path / "run"
+    shutil.copytree(dapg_run, copy, symlinks=True)
+    before = rows(copy)
+    monkeypatch.chdir(ms3_demos.parent)
+    args = ["--task", "PickCube-v1", "--out", str(copy), "--workers", "2", "--total-env-steps", "200",
+            "--keep-checkpoints", "5", *TINY, "--resume"]
+    assert main(["dapg", "--demos", ms3_demos.name, *args]) == 0  # the same demos spelt relatively: already done
+    assert rows(copy) == before
+    other = tmp_path / "other"
+    shutil.copytree(ms3_demos, other)
+    assert main(["dapg", "--demos", str(other), *args]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--demos" in err[-1] and "the run has" in err[-1]
