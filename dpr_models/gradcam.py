@@ -152,7 +152,8 @@ def read_frames(data: Path, split: str, num_frames: int, resolution: int, seed: 
     data = Path(data)
     if not (data / "manifest.json").is_file():
         raise ValueError(f"{data}: not a build-scannet output (no manifest.json)")
-    loader = ShardLoader(data, split, FrameTransform(resolution), collate, batch_size=1, seed=seed, num_workers=0)
+    loader = ShardLoader(data, split, FrameTransform(resolution), collate, batch_size=1, seed=seed, num_workers=0,
+                         kind="scannet")
     frames: list[dict] = []
     for batch in loader:
         frames.extend({"key": k, "rgb": r.numpy(), "depth": d.numpy()}

@@ -129,7 +129,8 @@ def bc_loader(path: str | os.PathLike, split: str = "train", *, batch_size: int,
     """A resumable, DDP-aware loader of BC batches from OUT/<task>, a local folder or an fsspec URL (see the
     module doc)."""
     root = ShardRoot(path)
-    loader = ShardLoader(root, split, None, collate, batch_size=batch_size, seed=seed, num_workers=num_workers, **kwargs)
+    loader = ShardLoader(root, split, None, collate, batch_size=batch_size, seed=seed, num_workers=num_workers,
+                         kind="maniskill-demos", **kwargs)
     stats = read_stats(root) if normalize else None  # after the manifest: a wrong folder is named as such
     if depth and not loader.manifest.model_extra.get("depth"):
         raise ValueError(f"{root}: demos recorded without depth (collect or convert them with --depth)")

@@ -26,6 +26,7 @@ from ..maniskill.observations import camera_images, flatten, proprio_groups
 from ..maniskill.runtime import check_action_size  # noqa: F401  (re-exported for the trainers)
 from ..shards.manifest import INDEX_NAME, read_manifest
 from .bc import BCTransform, read_stats
+from .root import check_kind
 
 KIND = "maniskill-demos"
 EVAL_TAG = 0x6576616C  # "eval": keeps evaluation seeds apart from collect-demos' SeedSequence([seed, attempt])
@@ -45,8 +46,7 @@ class OnlineObservations:
     def __init__(self, path: str | os.PathLike, normalize: bool = True, depth: bool = False):
         self.root = Path(path)
         manifest = read_manifest(self.root)
-        if manifest.kind != KIND:
-            raise DprDataError(f"{self.root}: a {manifest.kind!r} build, not ManiSkill demos")
+        check_kind(manifest, KIND, self.root)
         self.extra = manifest.model_extra
         if depth and not self.extra.get("depth"):
             raise DprDataError(f"{self.root}: demos recorded without depth (collect them with --depth)")

@@ -291,4 +291,4 @@ def pretrain_loader(path: str | os.PathLike, split: str = "train", *, batch_size
     normalize=False (augment="loader"): the fully augmented views come as uint8, a quarter of the bytes to
     collate, pin and send; `device.FinishViews` (which finishes any mode) normalises them on the device."""
     return ShardLoader(path, split, PretrainTransform(resolution, scale, augment, normalize), collate,
-                       batch_size=batch_size, seed=seed, num_workers=num_workers, **kwargs)
+                       batch_size=batch_size, seed=seed, num_workers=num_workers, kind="scannet", **kwargs)

@@ -14,7 +14,18 @@ import os
 from pathlib import Path
 from typing import IO
 
+from ..errors import DprDataError
 from ..shards.manifest import MANIFEST_NAME, Manifest, parse_manifest
+
+KINDS = {"scannet": "ScanNet shards (dpr-data build-scannet)",
+         "maniskill-demos": "ManiSkill demos (dpr-data collect-demos / convert-demos)"}
+
+
+def check_kind(manifest, kind: str | None, root) -> None:
+    """One DataError line unless the build is of `kind` (None: any): checked before a trainer creates anything."""
+    if kind is not None and manifest.kind != kind:
+        got = KINDS.get(manifest.kind, f"a {manifest.kind!r} build")
+        raise DprDataError(f"{root}: holds {got}, not {KINDS.get(kind, kind)}")
 
 
 def location(path: str | os.PathLike) -> str:

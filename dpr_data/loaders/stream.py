@@ -20,7 +20,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from .decode import DecodeError
 from .plan import ShardSpan, plan_worker, samples_per_rank
-from .root import ShardRoot
+from .root import ShardRoot, check_kind
 
 log = logging.getLogger(__name__)
 
@@ -154,9 +154,10 @@ class ShardLoader:
     def __init__(self, path: str | os.PathLike, split: str, transform, collate, *, batch_size: int, seed: int = 0,
                  num_workers: int = 0, mode: Literal["drop", "pad"] = "drop", shuffle: bool = True,
                  shuffle_buffer: int = 256, on_error: Literal["skip", "raise"] = "skip", rank: int | None = None,
-                 world_size: int | None = None, **dataloader_kwargs: Any):
+                 world_size: int | None = None, kind: str | None = None, **dataloader_kwargs: Any):
         self.root = ShardRoot(path)
         self.manifest = self.root.manifest()
+        check_kind(self.manifest, kind, self.root)
         if split not in self.manifest.splits or not self.manifest.splits[split].shards:
             raise ValueError(f"{self.root}: no shards for split {split!r} (has: {', '.join(self.manifest.splits)})")
         self.split = split

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import DprDataError
 from .decode import DecodeError, decode_member
 from .plan import ShardSpan
-from .root import ShardRoot
+from .root import ShardRoot, check_kind
 from .stream import iter_span
 
 KIND = "maniskill-demos"
@@ -51,8 +51,7 @@ def demo_trajectories(path: str | os.PathLike, split: str = "train") -> DemoTraj
     decoded). A build of another kind, an unknown split or a damaged member is a DataError naming the file."""
     root = ShardRoot(path)
     manifest = root.manifest()
-    if manifest.kind != KIND:
-        raise DprDataError(f"{root}: a {manifest.kind!r} build, not ManiSkill demos (collect-demos / convert-demos)")
+    check_kind(manifest, KIND, root)
     if not manifest.complete:
         raise DprDataError(f"{root}: an unfinished build (rerun the command that made it)")
     if split not in manifest.splits:
