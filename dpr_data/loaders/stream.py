@@ -78,20 +78,28 @@ class _Stream(IterableDataset):
         # DataLoader worker i plays plan worker (i + offset) % W: a resumed loader restarts its round-robin
         # at worker 0, while the batch due next comes from plan worker `offset`.
         w = ((0 if info is None else info.id) + self.worker_offset) % self.num_workers
-        spans = plan_worker(self.shards, seed=self.seed, epoch=self.epoch, rank=self.rank, world_size=self.world_size,
-                            worker=w, num_workers=self.num_workers, mode=self.mode, shuffle=self.shuffle)
+        plan = dict(seed=self.seed, epoch=self.epoch, rank=self.rank, world_size=self.world_size,
+                    num_workers=self.num_workers, mode=self.mode, shuffle=self.shuffle)
+        own = plan_worker(self.shards, worker=w, **plan)
         rng = np.random.default_rng([self.seed, self.epoch, self.rank, w])
         n_batches = self.worker_batches(w)
         if n_batches == 0:  # a share smaller than one batch: this worker yields nothing (its part is dropped)
             return
+        # Samples lost to damage are made up for from the rank's whole share (this worker's part first, then the
+        # others'), so the policy is the same for any worker count: skip and count each damaged sample once (on
+        # the pass over its own worker's part), and fail only when a pass over the whole share decodes nothing.
+        share = own + [s for k in range(1, self.num_workers)
+                       for s in plan_worker(self.shards, worker=(w + k) % self.num_workers, **plan)]
         skip = self.skip_batches[w]
         batch: list[dict] = []
-        done = 0
-        for _ in range(3):  # a second pass only makes up for samples skipped as undecodable
-            samples = self._samples(spans, rng)
+        done, first = 0, True
+        while True:
+            produced = 0
+            samples = self._samples(own if first else share, rng, count=first)
             if self.shuffle and self.shuffle_buffer > 1:
                 samples = _shuffled(samples, self.shuffle_buffer, rng)
             for s in samples:
+                produced += 1
                 batch.append(s)
                 if len(batch) == self.batch_size:
                     if done >= skip:
@@ -100,18 +108,21 @@ class _Stream(IterableDataset):
                     batch = []
                     if done == n_batches:
                         return
-        raise DecodeError(f"{self.root}: worker {w} produced {done} of its {n_batches} batches: too many undecodable "
-                          f"samples or unreadable shards (see the warnings above)")
+            if produced == 0 and not first:
+                raise DecodeError(f"{self.root}: no decodable sample in rank {self.rank}'s share of the split "
+                                  f"({len(share)} shard spans; see the warnings above)")
+            first = False
 
-    def _skipped(self, what: str, err: Exception, n: int = 1) -> None:
+    def _skipped(self, what: str, err: Exception, n: int = 1, count: bool = True) -> None:
         if self.on_error == "raise":
             raise DecodeError(f"{what}: {err}") from None
+        if not count:  # met again while making up for lost samples: already counted and reported
+            return
         with self.errors.get_lock():
             self.errors.value += n
         log.warning("skipped %s: %s", what, err)
 
-    def _samples(self, spans: list[ShardSpan], rng: np.random.Generator) -> Iterator[dict]:
-        good = 0
+    def _samples(self, spans: list[ShardSpan], rng: np.random.Generator, count: bool = True) -> Iterator[dict]:
         for span in spans:
             seen = 0
             try:
@@ -120,15 +131,12 @@ class _Stream(IterableDataset):
                     try:
                         sample = self.transform(key, members, rng)
                     except (DecodeError, KeyError, ValueError) as e:
-                        self._skipped(f"{key} in {self.root / span.path}", e)
+                        self._skipped(f"{key} in {self.root / span.path}", e, count=count)
                         continue
-                    good += 1
                     yield sample
             except (tarfile.TarError, EOFError, OSError) as e:  # a truncated or damaged shard: its rest is lost
                 self._skipped(f"the rest of {self.root / span.path} (after {seen} samples)", e,
-                              max(1, span.stop - span.start - seen))
-        if good == 0:
-            raise DecodeError(f"{self.root}: no decodable sample in this worker's part of the split")
+                              max(1, span.stop - span.start - seen), count=count)
 
 
 def _shuffled(it: Iterator[dict], size: int, rng: np.random.Generator) -> Iterator[dict]:

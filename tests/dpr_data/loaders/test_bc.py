@@ -47,3 +47,24 @@ def test_a_file_url_reads_like_the_folder(task_dir):
     assert url["key"] == local["key"]
     torch.testing.assert_close(url["action"], local["action"])  # stats.json read through fsspec too
     torch.testing.assert_close(url["images"], local["images"])
+
+
+def test_a_damaged_demos_shard_is_skipped_and_counted_alike_for_any_worker_count(task_dir, tmp_path):
+    """The BC stream follows the shard stream's policy: a truncated member is made up for, counted once."""
+    import shutil
+
+    from dpr_data.shards.writer import TarFileWriter, iter_tar_samples
+
+    out = tmp_path / "demos"
+    shutil.copytree(task_dir, out)
+    shard = sorted((out / "train").glob("*.tar"))[0]
+    samples = list(iter_tar_samples(shard))
+    w = TarFileWriter(shard)
+    for i, (k, m) in enumerate(samples):
+        w.add(k, {**m, "action.npy": m["action.npy"][:20]} if i % 10 == 3 else m)  # a truncated .npy
+    w.close()
+    bad = sum(1 for i in range(len(samples)) if i % 10 == 3)
+    for workers in (0, 2):
+        L = bc_loader(out, batch_size=8, shuffle=False, num_workers=workers)
+        n = sum(len(b["action"]) for b in L)
+        assert n == len(L) * 8 and L.errors == bad, workers

@@ -254,11 +254,50 @@ def test_a_truncated_shard_is_skipped_counted_or_raised(shards, tmp_path):
     shutil.copytree(shards, out)
     shard = out / "train" / "scannet-train-000000.tar"  # 7 samples
     shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
-    L = pretrain_loader(out, "train", batch_size=2, resolution=32, seed=0, shuffle=False)
-    got = keys(L)
-    assert len(got) == len(L) * 2 and L.errors >= 3  # the other shards make up for the lost samples
+    lost = None
+    for workers in (0, 1, 2, 3):  # the same policy and the same count for any worker count
+        L = pretrain_loader(out, "train", batch_size=2, resolution=32, seed=0, shuffle=False, num_workers=workers)
+        got = keys(L)
+        assert len(got) == len(L) * 2, workers  # the other shards make up for the lost samples
+        lost = L.errors if lost is None else lost
+        assert L.errors == lost >= 3, workers  # each lost sample counted once
     with pytest.raises(Exception, match="scannet-train-000000.tar"):
         keys(pretrain_loader(out, "train", batch_size=2, resolution=32, seed=0, shuffle=False, on_error="raise"))
+
+
+def test_a_worker_whose_whole_part_is_lost_makes_it_up_from_the_rest_of_the_share(shards, tmp_path):
+    import shutil
+
+    out = tmp_path / "t"
+    shutil.copytree(shards, out)
+    tars = sorted((out / "train").glob("*.tar"))
+    for shard in tars[:-1]:  # all but the last shard: worker 0's whole part (in the unshuffled order) is lost
+        shard.write_bytes(shard.read_bytes()[:700])
+    counts = set()
+    for workers in (0, 2):
+        L = pretrain_loader(out, "train", batch_size=2, resolution=32, seed=0, shuffle=False, num_workers=workers)
+        got = keys(L)
+        assert len(got) == len(L) * 2 and all(k.startswith(_keys_of(tars[-1])) for k in got), workers
+        counts.add(L.errors)
+    assert len(counts) == 1
+
+
+def _keys_of(tar) -> tuple[str, ...]:
+    from dpr_data.shards.writer import iter_tar_samples
+
+    return tuple(k for k, _ in iter_tar_samples(tar))
+
+
+def test_a_split_with_nothing_decodable_fails_the_same_way_for_any_worker_count(shards, tmp_path):
+    import shutil
+
+    out = tmp_path / "t"
+    shutil.copytree(shards, out)
+    for shard in (out / "train").glob("*.tar"):
+        shard.write_bytes(shard.read_bytes()[:700])  # a header and part of one member: nothing decodable
+    for workers in (0, 2):
+        with pytest.raises(Exception, match=r"no decodable sample in rank 0's share of the split"):
+            keys(pretrain_loader(out, "train", batch_size=2, resolution=32, seed=0, num_workers=workers))
 
 
 def test_fsspec_urls_read_like_local_folders(shards):
