@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from ..errors import ConfigError, DprDataError
 from ..shards.manifest import Manifest, write_json_atomic, write_manifest
-from ..shards.output_dir import prepare_output
+from ..shards.output_dir import begin_output, commit_output
 from .output import KIND, STAGING, StagedTrajectory, clear_task_output, stage_trajectory, write_task_output
 
 log = logging.getLogger(__name__)
@@ -217,8 +217,8 @@ def collect_demos(cfg: CollectDemosConfig) -> Manifest:
 
         if cfg.task not in solutions():
             raise ConfigError(f"--expert motion-planning has no solution for {cfg.task} (it has: {', '.join(solutions())})")
-    out = Path(cfg.out) / cfg.task
-    old = prepare_output(out, KIND, cfg.output_config(), cfg.overwrite, clear_task_output)
+    final = Path(cfg.out) / cfg.task
+    old, out = begin_output(final, KIND, cfg.output_config(), cfg.overwrite, clear_task_output)  # out: final or staging
     if old is not None and old.complete:
         return old
     staging = out / STAGING
@@ -281,6 +281,7 @@ def collect_demos(cfg: CollectDemosConfig) -> Manifest:
     )
     manifest = write_task_output(out, cfg.task, staged, cfg.seed, cfg.shard_max_samples, cfg.shard_max_bytes, manifest)
     shutil.rmtree(staging, ignore_errors=True)
+    commit_output(out, final, clear_task_output)  # an --overwrite replaces the previous build only now
     return manifest
 
 

@@ -23,7 +23,7 @@ from tyro.conf import Positional
 
 from ..errors import ConfigError, SourceError
 from ..shards.manifest import Manifest, write_manifest
-from ..shards.output_dir import prepare_output
+from ..shards.output_dir import begin_output, commit_output
 from .crosscheck import check_file
 from .observations import camera_images, proprio_groups, task_goal
 from .output import KIND, STAGING, StagedTrajectory, clear_task_output, load_staged, stage_trajectory, write_task_output
@@ -167,8 +167,8 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
                               f"files (motion planning) are replayed here")
         control_mode = file_mode if observed else cfg.control_mode
         _preflight(h5, episodes, observed, task, cfg.depth, path)
-        out = Path(cfg.out) / task
-        old = prepare_output(out, KIND, cfg.output_config(), cfg.overwrite, clear_task_output)
+        final = Path(cfg.out) / task
+        old, out = begin_output(final, KIND, cfg.output_config(), cfg.overwrite, clear_task_output)  # out: final or staging
         if old is not None and old.complete:
             return old
         write_manifest(out, Manifest(kind=KIND, config=cfg.output_config()))
@@ -216,6 +216,7 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
     )
     manifest = write_task_output(out, task, staged, cfg.seed, cfg.shard_max_samples, cfg.shard_max_bytes, manifest)
     shutil.rmtree(staging, ignore_errors=True)
+    commit_output(out, final, clear_task_output)  # an --overwrite replaces the previous build only now
     return manifest
 
 

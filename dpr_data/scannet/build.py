@@ -31,7 +31,7 @@ from tqdm import tqdm
 from ..errors import DprDataError, ShardError, SourceError
 from ..shards.index import read_index, write_index
 from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, Manifest, SceneRecord, ShardRecord, write_manifest
-from ..shards.output_dir import prepare_output as prepare_output_dir
+from ..shards.output_dir import begin_output, commit_output
 from ..shards.pack import SplitPacker
 from ..shards.verify import sha256_file
 from .config import BuildScanNetConfig
@@ -87,9 +87,10 @@ def _clear_output(out: Path) -> None:
             p.unlink()
 
 
-def prepare_output(out: Path, cfg: BuildScanNetConfig) -> Manifest | None:
-    """Check OUT may be written; returns the manifest of an earlier build with the same options, to resume."""
-    return prepare_output_dir(out, KIND, cfg.output_config(), cfg.overwrite, _clear_output)
+def prepare_output(out: Path, cfg: BuildScanNetConfig) -> tuple[Manifest | None, Path]:
+    """Check OUT may be written; returns the manifest of an earlier build with the same options (to resume) and the
+    folder to build in (OUT, or beside it while an --overwrite replaces another build)."""
+    return begin_output(out, KIND, cfg.output_config(), cfg.overwrite, _clear_output)
 
 
 def _split_intact(out: Path, old: Manifest, split: str) -> bool:
@@ -195,9 +196,9 @@ def _remove_stale_shards(out: Path, manifest: Manifest) -> None:
 def build_scannet(cfg: BuildScanNetConfig) -> BuildReport:
     """Build (or resume) OUT from SOURCE. Raises DprDataError for a problem with the whole build; a bad
     scene is recorded in the manifest and listed in the report's errors (or raises, with --on-error fail)."""
-    out = Path(cfg.out)
+    final = Path(cfg.out)
     scenes = find_scenes(cfg.source)
-    old = prepare_output(out, cfg)
+    old, out = prepare_output(final, cfg)  # out: where this run writes (final, or its --overwrite staging)
     opts = EncodeOptions(cfg.out_size, cfg.jpeg_quality, cfg.max_invalid_depth)
     manifest = Manifest(kind=KIND, config=cfg.output_config())
 
@@ -227,7 +228,7 @@ def build_scannet(cfg: BuildScanNetConfig) -> BuildReport:
                 manifest.scenes[p.source.scene_id] = p.record
     errors: list[str] = []
     if all(s in kept for s in SPLITS):
-        return BuildReport(out, old, errors, up_to_date=True)
+        return BuildReport(final, old, errors, up_to_date=True)
     write_manifest(out, manifest)  # records the options now, so a killed build is resumed, not refused
 
     tasks = [t for q in plans.values() for p in q for t in p.tasks]
@@ -293,5 +294,6 @@ def build_scannet(cfg: BuildScanNetConfig) -> BuildReport:
     write_manifest(out, manifest)
     if not errors:
         shutil.rmtree(out / STAGING, ignore_errors=True)
-    return BuildReport(out, manifest, errors)
+    commit_output(out, final, _clear_output)
+    return BuildReport(final, manifest, errors)
 

@@ -2,10 +2,17 @@
 
 A folder built with other options is refused, naming the options that differ, unless `overwrite`; then
 only what a build writes is removed (the caller's `clear`), never the user's other files.
+
+`--overwrite` of a different build never destroys it before the new one has succeeded (`begin_output` /
+`commit_output`): the new build is made in a staging folder beside OUT (`.<name>.overwrite`), resumable there,
+and swapped in only once complete. A failed or interrupted overwrite leaves the previous build byte-identical;
+a swap interrupted half-way is finished by the next run.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
 from pathlib import Path
 from typing import Callable
 
@@ -53,3 +60,55 @@ def prepare_output(out: Path, kind: str, config: dict, overwrite: bool, clear: C
         raise OutputError(f"{out}: not empty and holds no {MANIFEST_NAME}; choose an empty folder or pass --overwrite")
     clear(out)
     return None
+
+
+def overwrite_staging(out: Path) -> Path:
+    """Where an --overwrite builds before it replaces OUT: a hidden folder beside it (the same filesystem)."""
+    return out.parent / f".{out.name}.overwrite"
+
+
+def begin_output(out: Path, kind: str, config: dict, overwrite: bool,
+                 clear: Callable[[Path], None]) -> tuple[Manifest | None, Path]:
+    """(manifest of an earlier build to resume or None, the folder to build in). That folder is OUT itself, or,
+    when --overwrite would replace a different build, the staging folder (see the module doc); pass it to
+    commit_output once the build is complete."""
+    stage = overwrite_staging(out)
+    if stage.is_dir():
+        try:
+            staged = read_manifest(stage)
+        except ShardError:
+            staged = None
+        if staged is not None and staged.kind == kind and staged.config == config:
+            if staged.complete:  # killed during its swap: finish it
+                commit_output(stage, out, clear)
+                return prepare_output(out, kind, config, False, clear), out
+            return prepare_output(stage, kind, config, True, clear), stage  # resume the staged build
+        shutil.rmtree(stage)  # a staged build of other options: superseded
+    if overwrite and out.is_dir() and any(out.iterdir()):
+        try:
+            old = read_manifest(out) if (out / MANIFEST_NAME).exists() else None
+        except ShardError:
+            old = None
+        if old is None or old.kind != kind or old.config != config:
+            if old is None and not (out / MANIFEST_NAME).exists():
+                prepare_output(out, kind, config, overwrite, clear)  # a folder that holds no build: cleared as before
+                return None, out
+            return prepare_output(stage, kind, config, True, clear), stage
+    return prepare_output(out, kind, config, overwrite, clear), out
+
+
+def commit_output(target: Path, out: Path, clear: Callable[[Path], None]) -> None:
+    """Swap a complete staged build into OUT (nothing to do when it was built in OUT itself): the previous build's
+    files go (only what a build writes: `clear`), the new ones are moved in with the manifest last, so a swap
+    killed half-way is finished by the next run (begin_output)."""
+    if Path(target) == Path(out):
+        return
+    if (out / MANIFEST_NAME).exists():  # the previous build: only now is it removed
+        clear(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = sorted((p for p in target.rglob("*") if p.is_file()), key=lambda p: p.name == MANIFEST_NAME)
+    for p in files:
+        dst = out / p.relative_to(target)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(p, dst)
+    shutil.rmtree(target)

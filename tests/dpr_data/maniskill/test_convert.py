@@ -242,3 +242,23 @@ def test_a_json_that_does_not_describe_its_h5_is_refused(fixture, damage, messag
         convert(p, tmp_path / "out")
     assert "\n" not in str(e.value) and str(p.with_suffix(".json")) in str(e.value)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_failed_overwrite_keeps_the_previous_demos_and_a_rerun_replaces_them(tmp_path, monkeypatch):
+    import dpr_data.maniskill.convert as convert_module
+
+    out = tmp_path / "out"
+    convert(MS3, out, count=2)
+    task = out / "PickCube-v1"
+    before = {p.relative_to(task): p.read_bytes() for p in task.rglob("*") if p.is_file()}
+
+    def full_disk(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(convert_module, "write_task_output", full_disk)
+    with pytest.raises(OSError):
+        convert(MS3, out, count=3, overwrite=True)
+    assert {p.relative_to(task): p.read_bytes() for p in task.rglob("*") if p.is_file()} == before
+    monkeypatch.undo()
+    m = convert(MS3, out, count=3, overwrite=True)
+    assert m.trajectories == 3 and verify(task).ok and not (out / ".PickCube-v1.overwrite").exists()

@@ -259,3 +259,58 @@ def test_exported_scans_build_like_sens_files(sample_source, tmp_path):
         mg, mw = json.loads(got[k]["json"]), json.loads(want[k]["json"])
         assert mg["timestamp_color"] is None
         np.testing.assert_allclose(mg["camera_to_world"], mw["camera_to_world"], atol=1e-5)
+
+
+def test_a_failed_or_killed_overwrite_leaves_the_previous_build_byte_identical(source_copy, sample_source, tmp_path):
+    out = tmp_path / "o"
+    build_scannet(cfg(source_copy, out))
+    (out / "notes.txt").write_text("mine")  # the user's file beside the build
+    before = tree_bytes(out)
+    # 1. the new build fails (a scene is truncated, --on-error fail)
+    sens = source_copy / "scans" / "scene0011_00" / "scene0011_00.sens"
+    good = sens.read_bytes()
+    sens.write_bytes(good[:1000])
+    with pytest.raises(BuildFailed):
+        build_scannet(cfg(source_copy, out, frame_skip=3, overwrite=True, on_error="fail"))
+    assert tree_bytes(out) == before
+    sens.write_bytes(good)
+    # 2. the new build is killed mid-way; a rerun resumes it beside OUT, then swaps it in
+    cmd = [sys.executable, "-m", "dpr_data.cli", "build-scannet", str(source_copy), str(out), "--frame-skip", "1",
+           "--shard-max-samples", "8", "--workers", "1", "--no-progress", "--overwrite"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    stage = tmp_path / ".o.overwrite"
+    deadline = time.time() + 60
+    while not list((stage / STAGING).glob("*/*.json")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert stage.is_dir(), "the build finished before it could be killed"
+    assert tree_bytes(out) == before
+    subprocess.run(cmd, check=True)
+    ref = tmp_path / "ref"
+    build_scannet(cfg(source_copy, ref, frame_skip=1, shard_max_samples=8))
+    got = tree_bytes(out)
+    assert got.pop("notes.txt") == b"mine" and got == tree_bytes(ref) and not stage.exists()
+
+
+def test_a_swap_killed_half_way_is_finished_by_the_next_run(sample_source, tmp_path, monkeypatch):
+    import dpr_data.shards.output_dir as output_dir
+
+    out, ref = tmp_path / "o", tmp_path / "ref"
+    build_scannet(cfg(sample_source, out))
+    build_scannet(cfg(sample_source, ref, frame_skip=3))
+    real, moved = os.replace, []
+
+    def dying_replace(a, b):
+        if len(moved) == 2:
+            raise KeyboardInterrupt  # as if killed after two files were swapped in
+        moved.append(a)
+        real(a, b)
+
+    monkeypatch.setattr(output_dir.os, "replace", dying_replace)
+    with pytest.raises(KeyboardInterrupt):
+        build_scannet(cfg(sample_source, out, frame_skip=3, overwrite=True))
+    monkeypatch.setattr(output_dir.os, "replace", real)
+    r = build_scannet(cfg(sample_source, out, frame_skip=3, overwrite=True))
+    assert tree_bytes(out) == tree_bytes(ref) and verify(out).ok and r.manifest.complete
+    assert not (tmp_path / ".o.overwrite").exists()
