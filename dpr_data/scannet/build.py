@@ -93,6 +93,20 @@ def prepare_output(out: Path, cfg: BuildScanNetConfig) -> tuple[Manifest | None,
     return begin_output(out, KIND, cfg.output_config(), cfg.overwrite, _clear_output)
 
 
+def _nothing_written(scenes: list, manifest: Manifest, cfg: BuildScanNetConfig) -> str:
+    """Why a build holds no frame, as counts: scenes left out and why, frames dropped and why."""
+    recs = manifest.scenes.values()
+    dropped: dict[str, int] = {}
+    for r in recs:
+        for k, n in r.dropped.items():
+            dropped[k] = dropped.get(k, 0) + n
+    parts = [f"{len(scenes)} scene(s) found", f"{len(manifest.skipped)} in no split list",
+             f"{len(scenes) - len(manifest.skipped) - len(manifest.scenes)} left out by --fraction {cfg.fraction}",
+             f"{sum(r.status == 'error' for r in recs)} failed", f"{sum(r.frames_read for r in recs)} frame(s) read"]
+    parts += [f"{n} dropped for {k}" for k, n in sorted(dropped.items())]
+    return ", ".join(parts)
+
+
 def _split_intact(out: Path, old: Manifest, split: str) -> bool:
     rec = old.splits.get(split)
     if rec is None:
@@ -288,6 +302,10 @@ def build_scannet(cfg: BuildScanNetConfig) -> BuildReport:
             tables.extend(packers[split].tables)
         elif split in kept:
             tables.append(old_index.filter(pc.equal(old_index["split"], split)).cast(INDEX_SCHEMA))
+    if not any(r.num_samples for r in manifest.splits.values()):
+        write_manifest(out, manifest)  # left incomplete: a rerun with other options or sources is not refused
+        first = f"; the first failure: {errors[0]}" if errors else ""
+        raise BuildFailed(f"{final}: the build wrote no frames ({_nothing_written(scenes, manifest, cfg)}){first}")
     _remove_stale_shards(out, manifest)
     write_index(out, pa.concat_tables(tables))
     manifest.complete = True

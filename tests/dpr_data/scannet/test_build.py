@@ -314,3 +314,36 @@ def test_a_swap_killed_half_way_is_finished_by_the_next_run(sample_source, tmp_p
     r = build_scannet(cfg(sample_source, out, frame_skip=3, overwrite=True))
     assert tree_bytes(out) == tree_bytes(ref) and verify(out).ok and r.manifest.complete
     assert not (tmp_path / ".o.overwrite").exists()
+
+
+def _rename_scene(src: Path, old: str, new: str) -> None:
+    os.rename(src / "scans" / old, src / "scans" / new)
+    os.rename(src / "scans" / new / f"{old}.sens", src / "scans" / new / f"{new}.sens")
+
+
+@pytest.mark.parametrize("case", ["no split list", "every frame dropped", "fraction", "every scene failed"])
+def test_a_build_that_writes_nothing_fails_with_the_reason_counts(case, source_copy, tmp_path, capsys):
+    from dpr_data.cli import main
+
+    args = [str(source_copy), str(tmp_path / "o"), "--frame-skip", "2", "--workers", "1", "--no-progress"]
+    if case == "no split list":
+        for i, scene in enumerate(sorted(p.name for p in (source_copy / "scans").iterdir())):
+            _rename_scene(source_copy, scene, f"scene99{i:02d}_00")
+        want = r"2 scene\(s\) found, 2 in no split list"
+    elif case == "every frame dropped":
+        args += ["--max-invalid-depth", "0"]  # the sample's depth has holes in every frame
+        want = r"0 failed, \d+ frame\(s\) read, \d+ dropped for invalid_depth"
+    elif case == "fraction":
+        args += ["--fraction", "0.001"]
+        want = r"2 left out by --fraction 0.001"
+    else:
+        for sens in (source_copy / "scans").glob("*/*.sens"):
+            sens.write_bytes(sens.read_bytes()[:1000])
+        want = r"2 failed.*the first failure: .*truncated"
+    assert main(["build-scannet", *args]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "the build wrote no frames" in err[-1], err
+    import re
+
+    assert re.search(want, err[-1]), err[-1]
+    assert not (tmp_path / "o" / "index.parquet").exists()
