@@ -76,3 +76,29 @@ def ms2_demos(tmp_path_factory) -> Path:
 def ms3_demos(tmp_path_factory) -> Path:
     """ManiSkill 3's PickCube-v1 replay file converted (read-only: copy it to damage it)."""
     return _converted(MS3_FILE, tmp_path_factory)
+
+
+def ctrl_c(proc, deadline_s: float = 60) -> tuple[int, list[str], list[int]]:
+    """Send SIGINT to the process group of `proc` (started with start_new_session=True and stderr=PIPE, text), as a
+    terminal's Ctrl-C does: (exit code, stderr lines, pids of the group still alive afterwards, zombies aside)."""
+    import os
+    import signal
+    import time
+
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=deadline_s)
+    alive: list[int] = []
+    for _ in range(50):
+        alive = []
+        for d in Path("/proc").iterdir():
+            try:
+                if d.name.isdigit() and os.getpgid(int(d.name)) == proc.pid:
+                    state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
+                    if state != "Z":
+                        alive.append(int(d.name))
+            except (OSError, ProcessLookupError, IndexError):
+                continue
+        if not alive:
+            break
+        time.sleep(0.1)
+    return proc.returncode, err.strip().splitlines(), alive

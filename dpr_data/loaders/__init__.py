@@ -12,15 +12,28 @@ Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware,
 """
 
 from ..errors import DprDataError as DataError  # what a bad path or manifest raises, for callers to report
-from .bc import bc_loader
-from .decode import DecodeError, decode_member
-from .device import FinishViews
-from .online import OnlineObservations, check_action_size, check_task, make_state_env
-from .pretrain import pretrain_loader
-from .root import location
-from .stream import ShardLoader
-from .trajectories import DemoTrajectories, DemoTrajectory, demo_trajectories
 
-__all__ = ["bc_loader", "check_action_size", "FinishViews", "OnlineObservations", "pretrain_loader", "ShardLoader",
-           "decode_member", "DecodeError", "DataError", "demo_trajectories", "DemoTrajectories", "DemoTrajectory",
-           "location", "make_state_env", "check_task"]
+# Names are imported on first use (PEP 562), so importing a light submodule (dpr-data's CLI reads doctor.py's
+# options) never pulls in torch.
+_WHERE = {
+    "bc_loader": ".bc", "DecodeError": ".decode", "decode_member": ".decode", "FinishViews": ".device",
+    "OnlineObservations": ".online", "check_action_size": ".online", "check_task": ".online",
+    "make_state_env": ".online", "pretrain_loader": ".pretrain", "location": ".root", "ShardLoader": ".stream",
+    "DemoTrajectories": ".trajectories", "DemoTrajectory": ".trajectories", "demo_trajectories": ".trajectories",
+}
+
+__all__ = ["DataError", *_WHERE]
+
+
+def __getattr__(name: str):
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    from importlib import import_module
+
+    value = getattr(import_module(_WHERE[name], __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

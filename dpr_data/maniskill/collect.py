@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing
 import os
 import shutil
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -24,6 +23,7 @@ from tqdm import tqdm
 from ..errors import ConfigError, DprDataError
 from ..shards.manifest import Manifest, write_json_atomic, write_manifest
 from ..shards.output_dir import begin_output, commit_output
+from ..workers import worker_pool
 from .output import KIND, STAGING, StagedTrajectory, clear_task_output, stage_trajectory, write_task_output
 
 log = logging.getLogger(__name__)
@@ -241,9 +241,7 @@ def collect_demos(cfg: CollectDemosConfig) -> Manifest:
     bar = tqdm(total=N, unit="traj", desc=f"collect {cfg.task}", disable=not cfg.progress, dynamic_ncols=True)
     bar.update(min(N, sum(r["success"] for r in done.values())))
     workers = min(cfg.workers, cap)
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                             initargs=(cfg, 1 if workers > 1 else None)) as pool:
+    with worker_pool(workers, initializer=_init_worker, initargs=(cfg, 1 if workers > 1 else None)) as pool:
         todo = iter(k for k in range(cap) if k not in done)
         running = {}
         while (wins := selected()) is None:

@@ -15,10 +15,9 @@ missing and packs again, producing the same bytes. Staging is removed once a bui
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import shutil
 from collections import Counter, deque
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -34,6 +33,7 @@ from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, Manifest, SceneRecord, 
 from ..shards.output_dir import begin_output, commit_output
 from ..shards.pack import SplitPacker
 from ..shards.verify import sha256_file
+from ..workers import worker_pool
 from .config import BuildScanNetConfig
 from .frames import INDEX_SCHEMA, ChunkResult, ChunkTask, EncodeOptions, load_staged, process_chunk
 from .source import SceneSource, find_scenes, open_scan
@@ -152,22 +152,18 @@ def _run_tasks(tasks: list[ChunkTask], workers: int) -> Iterator[ChunkResult]:
     if workers <= 1 or len(tasks) <= 1:
         yield from map(process_chunk, tasks)
         return
-    ctx = multiprocessing.get_context("spawn")  # no fork of a process that has threads (tqdm, OpenCV)
-    with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as pool:
+    # spawn: no fork of a process that has threads (tqdm, OpenCV); a Ctrl-C ends the workers quietly (workers.py)
+    with worker_pool(min(workers, len(tasks))) as pool:
         todo = iter(tasks)
         running: set[Future] = set()
-        try:
-            while True:
-                while len(running) < 4 * workers and (t := next(todo, None)) is not None:
-                    running.add(pool.submit(process_chunk, t))
-                if not running:
-                    return
-                done, running = wait(running, return_when=FIRST_COMPLETED)
-                for f in done:
-                    yield f.result()
-        finally:
-            for f in running:
-                f.cancel()
+        while True:  # an interrupt or error ends the workers at once (worker_pool), dropping what is queued
+            while len(running) < 4 * workers and (t := next(todo, None)) is not None:
+                running.add(pool.submit(process_chunk, t))
+            if not running:
+                return
+            done, running = wait(running, return_when=FIRST_COMPLETED)
+            for f in done:
+                yield f.result()
 
 
 # --- packing ----------------------------------------------------------------------------------------

@@ -9,10 +9,8 @@ dropout), grazing surfaces and far walls read 0, and IMU records follow the fram
 
 from __future__ import annotations
 
-import multiprocessing
 import os
 import zlib
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -21,6 +19,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ..workers import worker_pool
 from .align import scale_intrinsics
 from .sens_writer import SensWriter
 
@@ -190,7 +189,7 @@ def make_sample(directory: str | os.PathLike, frames: int = 60, seed: int = 0,
             _write_sample_scene(job)
             bar.update()
     else:
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with worker_pool(workers) as pool:
             for _ in pool.map(_write_sample_scene, jobs):
                 bar.update()
     bar.close()

@@ -19,10 +19,8 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +29,7 @@ from safetensors.torch import load_file
 from tqdm import tqdm
 
 from dpr_data.loaders import OnlineObservations, check_action_size
+from dpr_data.workers import worker_pool
 
 from ..devices import resolve_device, to_device
 from ..policy.config import PolicyConfig
@@ -160,10 +159,10 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike,
             env.close()
     else:
         chunks = [seeds[i::opts.workers] for i in range(opts.workers)]
-        ctx = multiprocessing.get_context("spawn")  # ManiSkill/SAPIEN and torch threads do not survive fork
         episodes, videos = [], {}
-        with ProcessPoolExecutor(opts.workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(str(checkpoint), str(demos), depth, opts.max_episode_steps)) as pool:
+        # spawn (ManiSkill/SAPIEN and torch threads do not survive fork); a Ctrl-C ends the workers quietly
+        with worker_pool(opts.workers, initializer=_init_worker,
+                         initargs=(str(checkpoint), str(demos), depth, opts.max_episode_steps)) as pool:
             futures = [pool.submit(_worker_run, c, [s for s in c if s in record]) for c in chunks if c]
             for f in futures:
                 eps, vids = f.result()

@@ -61,3 +61,10 @@ def test_verify_reports_the_damaged_shard(sample_source, tmp_path):
     data[700] ^= 0x10  # inside the first member's data
     shard.write_bytes(bytes(data))
     _one_line_error(dpr_data("verify", out), "scannet-train-000000.tar: sha256 differs")
+
+
+def test_the_cli_starts_without_torch():
+    """`dpr-data` starts in a fraction of a second: no torch, torchvision or simulator at start-up."""
+    code = "import sys, dpr_data.cli; print(sorted(m for m in ('torch', 'torchvision', 'mani_skill') if m in sys.modules))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == "[]"

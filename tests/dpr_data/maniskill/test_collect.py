@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ import webdataset as wds
 from dpr_data.loaders.decode import decode_member
 from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
 from dpr_data.shards.verify import verify
+from tests.conftest import ctrl_c
 
 
 def tree_bytes(d: Path) -> dict[str, bytes]:
@@ -112,21 +112,22 @@ def test_stack_cube_has_both_views_and_its_goal(tmp_path):
     assert goal.shape == (3,) and 0.03 < goal[2] < 0.07  # on top of cube B, resting on the table
 
 
-def test_kill_mid_collection_then_rerun_resumes_to_the_same_bytes(pickcube, tmp_path):
-    """Killed while collecting with 2 workers, resumed with 1: byte-identical to the uninterrupted run."""
+def test_ctrl_c_mid_collection_is_one_line_and_a_rerun_resumes_to_the_same_bytes(pickcube, tmp_path):
+    """Ctrl-C while collecting with 2 workers: one line, every worker ended; resumed with 1 worker, the output is
+    byte-identical to the uninterrupted run."""
     ref_dir, _ = pickcube
     cmd = [sys.executable, "-m", "dpr_data.cli", "collect-demos", "--task", "PickCube-v1", "--out", str(tmp_path),
            "--num-trajectories", "3", "--no-progress"]
     proc = subprocess.Popen(cmd + ["--workers", "2"], start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            stderr=subprocess.PIPE, text=True)
     staging = tmp_path / "PickCube-v1" / ".staging"
     deadline = time.time() + 300
     while not list(staging.glob("attempt-*.json")) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    rc, err, alive = ctrl_c(proc)
+    assert rc == 130 and err == ["dpr-data: error: interrupted; rerun the same command to resume"] and not alive
     assert not json.loads((tmp_path / "PickCube-v1" / "manifest.json").read_text())["complete"]
-    assert list(staging.glob("attempt-*.json")), "nothing was staged before the kill"
+    assert list(staging.glob("attempt-*.json")), "nothing was staged before the interrupt"
     subprocess.run(cmd + ["--workers", "1"], check=True, capture_output=True)
     assert tree_bytes(tmp_path / "PickCube-v1") == tree_bytes(ref_dir)
 

@@ -347,3 +347,25 @@ def test_a_build_that_writes_nothing_fails_with_the_reason_counts(case, source_c
 
     assert re.search(want, err[-1]), err[-1]
     assert not (tmp_path / "o" / "index.parquet").exists()
+
+
+@pytest.mark.parametrize("when", ["starting", "building"])
+def test_ctrl_c_with_several_workers_is_one_line_and_the_build_resumes(when, sample_source, tmp_path):
+    from tests.conftest import ctrl_c
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "dpr_data.cli", "build-scannet", str(sample_source), str(out), "--frame-skip", "1",
+           "--shard-max-samples", "8", "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    # "starting": as soon as the build has begun, while its workers are still importing; "building": mid-build
+    while time.time() < deadline and proc.poll() is None and not (
+            (out / "manifest.json").exists() if when == "starting" else list((out / STAGING).glob("*/*.json"))):
+        time.sleep(0.005)
+    rc, err, alive = ctrl_c(proc)
+    assert rc == 130 and err == ["dpr-data: error: interrupted; rerun the same command to resume"], err
+    assert not alive
+    subprocess.run(cmd, check=True, capture_output=True)
+    ref = tmp_path / "ref"
+    build_scannet(cfg(sample_source, ref, frame_skip=1, shard_max_samples=8))
+    assert tree_bytes(out) == tree_bytes(ref)
