@@ -6,7 +6,7 @@
   `dpr-data build-scannet` defaults, exactly as `make demo` does (an existing WORK/scannet is reused).
 - maniskill-sample: the ManiSkill 2 PickCube-v0 fixture converted with `dpr-data convert-demos` defaults.
 Each card is written next to its build (so the build can be published) and copied with its samples.png
-to DEST/<name>/. Paths in the cards are relative to the repository root, so reruns give the same bytes.
+to DEST/<name>/. The cards show paths as the manifests record them (absolute); reruns give the same bytes.
 """
 
 from __future__ import annotations
@@ -49,8 +49,6 @@ def main() -> int:
     ap.add_argument("--demos-file", type=Path, default=DEMOS_FILE, help="the ManiSkill trajectory file")
     a = ap.parse_args()
     work, dest, demos_file = a.work.absolute(), a.dest.absolute(), a.demos_file.absolute()
-    os.chdir(REPO)  # the cards show paths relative to the working directory
-    demos_file = Path(os.path.relpath(demos_file))  # recorded as given: ../shared/fixtures/... in every clone
     try:
         for name, out in build_samples(work, demos_file).items():
             write_card(out)

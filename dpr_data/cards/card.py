@@ -2,7 +2,7 @@
 
 The front matter is a DatasetCardData (metadata.py); the body is templates/dataset_card.md rendered by
 DatasetCard.from_template with the numbers of describe.py. Rerunning on an unchanged build writes the same
-bytes (paths are shown relative to the working directory).
+bytes, from any working directory (paths are shown as the manifest records them).
 """
 
 from __future__ import annotations

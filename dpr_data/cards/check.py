@@ -1,14 +1,18 @@
 """`dpr-data card PATH --check`: a card's numbers against the manifest, its enum fields against the Hub's values.
 
-Checked against the manifest itself (not against a freshly rendered card), so a bug in the card writer is
-caught too: split counts and bytes (front matter and body), data_files patterns, shard checksums, the
-sha256 of manifest/index/stats, the size category, the licence and gating of ScanNet-derived data, the
-feature names, and that every image the card shows exists. Each problem is one line naming the card and
-the field.
+The front matter and the split and checksum tables are checked against the manifest itself (not against a
+freshly rendered card), so a bug in the card writer is caught too: split counts and bytes (front matter and
+body), data_files patterns, shard checksums, the sha256 of manifest/index/stats, the size category, the licence
+and gating of ScanNet-derived data, the feature names, and that every image the card shows exists. Then the rest
+of the body is compared with the card the build gives now, line by line: every line of it that states a number or
+lies in a code block (the rebuild command, the config, frames written, drop counts, depth and action statistics,
+scene counts, ...) must be in the card unchanged; prose a user added is left alone. Each problem is one line
+naming the card and the field or line.
 """
 
 from __future__ import annotations
 
+import difflib
 import fnmatch
 import os
 import re
@@ -153,4 +157,58 @@ def check_card(out: str | os.PathLike, card_path: str | os.PathLike | None = Non
     for ref in IMAGE_REF.findall(card.text):
         if "://" not in ref and not (path.parent / ref).is_file():
             problems.append(f"{path}: image {ref}: missing next to the card")
+    problems += _body_differences(out, card.text, path)
     return problems
+
+
+def _same_command_elsewhere(want: str, have: str, out: Path) -> bool:
+    """The rebuild command of a copy of the build (`dpr-data publish`): the same but for the output folder it names,
+    which the manifest does not record."""
+    import shlex
+
+    if not want.startswith("dpr-data "):
+        return False
+    try:
+        w, h = shlex.split(want), shlex.split(have)
+    except ValueError:
+        return False
+    here = {out.as_posix(), out.parent.as_posix()}  # demos builds name OUT, the parent of OUT/<task>
+    return len(w) == len(h) and all(a == b or a in here for a, b in zip(w, h))
+
+
+_CARD_VERSION = re.compile(r"\(this card by `dpr` [^)]*\)")  # which dpr wrote the card is not the build's to know
+MAX_LINES = 10
+
+
+def _body_differences(out: Path, text: str, path: Path) -> list[str]:
+    """Lines of the card the build gives now that state a number or sit in a code block, and that the card does
+    not have unchanged (one problem per changed or removed line, at most MAX_LINES)."""
+    from .card import build_card  # rendering imports the template machinery: only when checking
+
+    refs = IMAGE_REF.findall(text)
+    want = _CARD_VERSION.sub("(this card by `dpr` *)", build_card(out, refs[0] if refs else "samples.png").text)
+    have = _CARD_VERSION.sub("(this card by `dpr` *)", text)
+    want_lines, have_lines = want.splitlines(), have.splitlines()
+    fenced, inside = set(), False
+    for i, line in enumerate(want_lines):
+        if line.startswith("```"):
+            inside = not inside
+        elif inside:
+            fenced.add(i)
+    problems = []
+    matcher = difflib.SequenceMatcher(None, want_lines, have_lines, autojunk=False)
+    for op, i1, i2, j1, j2 in matcher.get_opcodes():
+        if op not in ("replace", "delete"):
+            continue  # "insert": lines the user added
+        for k, i in enumerate(range(i1, i2)):
+            line = want_lines[i]
+            if not (i in fenced or re.search(r"\d", line)):
+                continue
+            got = have_lines[j1 + k] if op == "replace" and j1 + k < j2 else None
+            if got is not None and _same_command_elsewhere(line, got, out):
+                continue
+            where = f"line {j1 + k + 1}" if got is not None else f"after line {j1}"
+            problems.append(f"{path}: body {where}: card says {got.strip() if got else '(nothing)'!r}, "
+                            f"the build gives {line.strip()!r}")
+    return problems[:MAX_LINES] + ([f"{path}: body: {len(problems) - MAX_LINES} more changed line(s)"]
+                                   if len(problems) > MAX_LINES else [])

@@ -57,10 +57,9 @@ class Feature:
 
 
 def display_path(p: str | os.PathLike) -> str:
-    """A path as a card shows it: relative to the working directory when below it or its parent (the sample
-    cards name ../shared/fixtures), so cards built in two clones read the same; absolute otherwise."""
-    rel = os.path.relpath(os.path.abspath(p))
-    return Path(rel).as_posix() if not rel.startswith(f"..{os.sep}..") else str(p)
+    """A path as a card shows it: exactly as the manifest records it (absolute, resolved when built), so the card,
+    the manifest and `--check` from any working directory agree on where the data came from."""
+    return Path(p).as_posix()
 
 
 def shard_pattern(paths: list[str]) -> list[str]:

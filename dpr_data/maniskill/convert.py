@@ -212,7 +212,7 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
                               max(s.length for s in staged)),
         robot=robot, expert=f"file:{path.name}", attempts=len(staged), trajectories=len(staged), successes=sum(s.success for s in staged),
         success_rate=sum(s.success for s in staged) / len(staged),
-        source=f"{path} ({'observations from the file' if observed else 'replayed and rendered by dpr'})",
+        source=f"{path.resolve()} ({'observations from the file' if observed else 'replayed and rendered by dpr'})",
     )
     manifest = write_task_output(out, task, staged, cfg.seed, cfg.shard_max_samples, cfg.shard_max_bytes, manifest)
     shutil.rmtree(staging, ignore_errors=True)

@@ -20,11 +20,12 @@ def test_checked_in_sample_cards_are_current(tmp_path):
     for name in ("scannet-sample", "maniskill-sample"):
         for f in ("README.md", "samples.png"):
             fresh, kept = (tmp_path / "cards" / name / f).read_bytes(), (REPO / "data_cards" / name / f).read_bytes()
-            if f == "README.md":  # the checked-in cards were built in demo_out/, as `make demo` does
-                fresh = fresh.replace(str(tmp_path / "work").encode(), b"demo_out")
-                # the fixture file as the card names it: ../shared/... beside the clone, or its resolved path
-                fresh, kept = (x.replace(str(FIXTURES.resolve()).encode(), b"FIXTURES")
-                               .replace(b"../shared/fixtures", b"FIXTURES") for x in (fresh, kept))
+            if f == "README.md":  # the cards name the absolute paths the manifests record: the build folder
+                # (demo_out/ of the clone that wrote them, WORK here) and the fixture file
+                fresh = fresh.replace(str(tmp_path / "work").encode(), b"WORK")
+                fresh = fresh.replace(str(FIXTURES.resolve()).encode(), b"FIXTURES")
+                kept = re.sub(rb"/[^\s`'\"]*?/demo_out", b"WORK", kept)
+                kept = re.sub(rb"/[^\s`'\"]*?/fixtures(?=/)", b"FIXTURES", kept)
                 # manifest.json records the build's absolute source folder: its size and hash follow the clone
                 fresh, kept = (re.sub(rb"\| `manifest.json` \|[^\n]*", b"", x) for x in (fresh, kept))
             assert fresh == kept, f"data_cards/{name}/{f} is stale: run `python pipelines/sample_cards.py`"

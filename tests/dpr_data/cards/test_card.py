@@ -139,3 +139,47 @@ def test_hub_values():
     assert invalid_enum_values("task_categories", ["robotics", "robots"]) == ["robots"]
     assert invalid_enum_values("source_datasets", ["extended|scannet", "copied"]) == ["copied"]
     assert invalid_enum_values("tags", ["anything"]) == []  # free text
+
+
+BODY_EDITS = {  # kind -> (what, pattern, replacement); every number the body states is the build's
+    "scannet": [
+        ("rebuild command", r"--frame-skip 5", "--frame-skip 6"),
+        ("config block", r'"frame_skip": 5', '"frame_skip": 4'),
+        ("frames written", r"(\d+) frames selected, (\d+) written", lambda m: f"{m[1]} frames selected, {int(m[2]) + 1} written"),
+        ("scene count", r"(\d+) scene\(s\) \(", lambda m: f"{int(m[1]) + 1} scene(s) ("),
+        ("drop count", r"\| invalid_pose \| (\d+) \|", lambda m: f"| invalid_pose | {int(m[1]) + 2} |"),
+        ("depth statistics", r"(\| train \| \d+ \| \d+ \| )(\d\.\d{3})", lambda m: f"{m[1]}0.999"),
+    ],
+    "demos": [
+        ("rebuild command", r"--seed 0", "--seed 1"),
+        ("success rate", r"success rate (\d+\.\d)%", "success rate 99.9%"),
+        ("action statistics", r"\| 0 \| (-?\d\.\d{4}) \|", "| 0 | 0.5000 |"),
+        ("episode limit", r"episode limit (\d+)", lambda m: f"episode limit {int(m[1]) + 5}"),
+    ],
+}
+
+
+def test_check_catches_any_edited_number_in_the_body_and_leaves_added_prose_alone(carded, capsys):
+    kind = "scannet" if read_manifest(carded).kind == "scannet" else "demos"
+    card = carded / "README.md"
+    original = card.read_text()
+    card.write_text(original.replace("## Splits", "Notes: we used this for our 2026 runs.\n\n## Splits"))
+    assert _check_cli(carded, capsys) == (0, [])  # a user's added prose is theirs
+    for what, pattern, repl in BODY_EDITS[kind]:
+        edited = re.sub(pattern, repl, original, count=1)
+        assert edited != original, what
+        card.write_text(edited)
+        rc, lines = _check_cli(carded, capsys)
+        assert rc == 1 and lines and all(str(card) in line for line in lines), (what, lines)
+        assert any("body" in line for line in lines), (what, lines)
+    card.write_text(original)
+    assert _check_cli(carded, capsys) == (0, [])
+
+
+def test_check_from_another_working_directory_and_of_a_card_that_names_the_manifests_paths(carded, tmp_path,
+                                                                                           monkeypatch, capsys):
+    m = read_manifest(carded)
+    source = m.config.get("source") or m.config.get("file")
+    assert source and source.startswith("/") and f"{source}" in (carded / "README.md").read_text()
+    monkeypatch.chdir(tmp_path)
+    assert _check_cli(carded, capsys) == (0, [])
