@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import io
 import json
+import struct
+import zlib
 from typing import Any
 
 import cv2
@@ -16,6 +18,30 @@ import numpy as np
 
 class DecodeError(ValueError):
     """A member's bytes are not what its extension says."""
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_problem(data: bytes) -> str | None:
+    """What is wrong with a PNG's chunk structure (signature, lengths, CRCs, IEND), or None. Checked before
+    libpng sees the bytes: libpng prints its own complaints to stderr ("libpng error: ...") on damaged data, and
+    every damage by flipped or lost bytes breaks a chunk's CRC or framing first."""
+    if not data.startswith(PNG_SIGNATURE):
+        return "no PNG signature"
+    pos, n, view = len(PNG_SIGNATURE), len(data), memoryview(data)
+    while pos + 12 <= n:
+        length, kind = struct.unpack_from(">I4s", data, pos)
+        end = pos + 12 + length
+        if end > n:
+            return f"chunk {kind.decode('latin-1')!r} at byte {pos} claims {length} bytes, {n - pos - 12} remain (truncated?)"
+        (crc,) = struct.unpack_from(">I", data, end - 4)
+        if zlib.crc32(view[pos + 4:end - 4]) != crc:
+            return f"chunk {kind.decode('latin-1')!r} at byte {pos} fails its CRC"
+        if kind == b"IEND":
+            return None
+        pos = end
+    return "no IEND chunk (truncated?)"
 
 
 def decode_member(ext: str, data: bytes) -> Any:
@@ -36,6 +62,8 @@ def decode_member(ext: str, data: bytes) -> Any:
             raise DecodeError(f"invalid npy: {e}") from None
     if kind in ("jpg", "jpeg", "png"):
         flags = cv2.IMREAD_UNCHANGED if kind == "png" else cv2.IMREAD_COLOR
+        if kind == "png" and (problem := png_problem(data)) is not None:
+            raise DecodeError(f"undecodable {ext} ({len(data)} bytes): {problem}")
         img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
         if img is None:
             raise DecodeError(f"undecodable {ext} ({len(data)} bytes)")

@@ -103,6 +103,10 @@ def read_header(f: BinaryIO, path: Path) -> SensHeader:
         raise SourceError(f"{path}: corrupt header: image sizes colour {cw}x{ch}, depth {dw}x{dh}")
     if not (np.isfinite(shift) and shift > 0):
         raise SourceError(f"{path}: corrupt header: depth_shift {shift}")
+    rest = os.fstat(f.fileno()).st_size - f.tell()
+    if n > rest // _FRAME_HEADER.size:
+        raise SourceError(f"{path}: corrupt header: it claims {n} frames, but the {rest} bytes after it hold at most "
+                          f"{rest // _FRAME_HEADER.size} frame records (a damaged frame count, or a truncated file)")
     return SensHeader(
         version=version,
         sensor_name=name,
@@ -153,21 +157,31 @@ class SensReader:
         if self._index is None:
             entries = []
             pos = self.header.frames_offset
+            h = self.header  # twice the raw size (and 64 KiB of headers): no codec's output is larger
+            max_color = 2 * h.color_width * h.color_height * 3 + 65536
+            max_depth = 2 * h.depth_width * h.depth_height * 2 + 65536
             for i in range(self.header.num_frames):
                 self._f.seek(pos)
                 raw = self._f.read(_FRAME_HEADER.size)
                 if len(raw) != _FRAME_HEADER.size:
                     raise SourceError(
-                        f"{self.path}: truncated at frame {i}: header says {self.header.num_frames} frames, "
-                        f"file ends after {i}"
+                        f"{self.path}: truncated at frame {i}: the header claims {self.header.num_frames} frames, "
+                        f"the file ends after {i} (a truncated file or a damaged frame count)"
                     )
                 vals = _FRAME_HEADER.unpack(raw)
                 ts_c, ts_d, c_size, d_size = vals[16:]
                 start = pos + _FRAME_HEADER.size
-                if start + c_size + d_size > self.file_size:
+                left = self.file_size - start
+                if c_size > max_color or d_size > max_depth:
                     raise SourceError(
-                        f"{self.path}: truncated at frame {i}: its payload ({c_size}+{d_size} bytes) "
-                        f"runs past the end of the file"
+                        f"{self.path}: corrupt frame header {i}: it claims a {c_size}-byte colour and a {d_size}-byte "
+                        f"depth payload, more than any encoding of a {h.color_width}x{h.color_height} frame "
+                        f"({max_color}) and a {h.depth_width}x{h.depth_height} depth ({max_depth}) takes"
+                    )
+                if c_size + d_size > left:
+                    raise SourceError(
+                        f"{self.path}: truncated at frame {i}: its payload ({c_size}+{d_size} bytes) runs past the "
+                        f"end of the file ({left} bytes left)"
                     )
                 pose = np.array(vals[:16], dtype=np.float32).reshape(4, 4)
                 entries.append(FrameEntry(i, pose, ts_c, ts_d, start, c_size, d_size))

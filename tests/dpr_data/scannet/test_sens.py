@@ -109,3 +109,26 @@ def test_corrupt_payloads_name_the_frame():
 def test_missing_file_is_one_clear_error(tmp_path):
     with pytest.raises(SourceError, match="nope.sens: cannot open"):
         SensReader(tmp_path / "nope.sens")
+
+
+def test_a_damaged_frame_count_or_payload_size_is_named_as_such(tmp_path):
+    p = tmp_path / "a.sens"
+    _write(p)
+    good = p.read_bytes()
+    with SensReader(p) as r:
+        count_at = r.header.frames_offset - 8  # the uint64 frame count ends the header
+        first_frame = r.header.frames_offset
+    for byte, message in [(7, r"corrupt header: it claims \d+ frames, but the \d+ bytes after it hold at most \d+ frame"),
+                          (0, r"truncated at frame 3: the header claims 4 frames, the file ends after 3")]:
+        data = bytearray(good)
+        data[count_at + byte] ^= 0x80 if byte == 7 else 0x07  # 3 -> a huge count / 3 -> 4
+        p.write_bytes(bytes(data))
+        with pytest.raises(SourceError, match=message):
+            with SensReader(p) as r:
+                r.index()
+    data = bytearray(good)
+    data[first_frame + 64 + 16 + 8 + 7] ^= 0xC0  # the first frame's depth_size, high byte
+    p.write_bytes(bytes(data))
+    with SensReader(p) as r, pytest.raises(SourceError, match=r"corrupt frame header 0: it claims a 144-byte colour and "
+                                                               r"a \d+-byte depth payload, more than any encoding"):
+        r.index()
