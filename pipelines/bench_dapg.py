@@ -7,7 +7,7 @@ and budget; success rate on held-out seeds against env steps and wall time.
 
 Demos: --demos, else --trajectories motion-planned demos collected into WORK/demos (split 8/1/1: 80 train).
 Each algorithm is one `dpr-train dapg --algo A` run in WORK/<algo> (rerunning resumes each to the budget, so
-the benchmark can span sessions); BC only is the dapg run's iteration 0 (its warm start, evaluated before
+the benchmark can be stopped and continued); BC only is the dapg run's iteration 0 (its warm start, evaluated before
 any RL). Prints one row per algorithm and writes WORK/curves.png (success rate against env steps and hours).
 """
 
