@@ -15,6 +15,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..quiet import c_stderr
+
 
 class DecodeError(ValueError):
     """A member's bytes are not what its extension says."""
@@ -64,9 +66,10 @@ def decode_member(ext: str, data: bytes) -> Any:
         flags = cv2.IMREAD_UNCHANGED if kind == "png" else cv2.IMREAD_COLOR
         if kind == "png" and (problem := png_problem(data)) is not None:
             raise DecodeError(f"undecodable {ext} ({len(data)} bytes): {problem}")
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-        if img is None:
-            raise DecodeError(f"undecodable {ext} ({len(data)} bytes)")
+        with c_stderr() as printed:  # libjpeg reports damage by printing it (PNGs were checked above)
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        if img is None or printed():
+            raise DecodeError(f"undecodable {ext} ({len(data)} bytes)" + (f": {printed()}" if printed() else ""))
         if ext.endswith("depth.png"):
             if img.dtype != np.uint16 or img.ndim != 2:
                 raise DecodeError(f"depth.png is {img.dtype} with shape {img.shape}, expected 2-D uint16")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -72,6 +73,17 @@ class ConvertDemosConfig:
             d.pop(k)
         d["file"] = str(Path(self.file).resolve())
         return d
+
+
+@contextmanager
+def _reading(path: Path):
+    """Errors of reading a damaged .h5 / .json (h5py's OSError on a bad chunk, a KeyError or TypeError from a
+    value of the wrong shape or type) as one SourceError naming the file."""
+    try:
+        yield
+    except (OSError, KeyError, TypeError, ValueError, AttributeError, RuntimeError, IndexError) as e:
+        msg = (str(e).splitlines() or [""])[0]
+        raise SourceError(f"{path}: damaged or not a ManiSkill trajectory file ({type(e).__name__}: {msg})") from None
 
 
 def _read_group(g: h5py.Group) -> dict[str, np.ndarray]:
@@ -141,32 +153,34 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
     path = Path(cfg.file)
     if not path.is_file():
         raise SourceError(f"{path}: missing")
-    env_info, episodes = _episodes(path)
-    if cfg.count:
-        episodes = episodes[: cfg.count]
-    task = env_info.get("env_id")
-    if not task:
-        raise SourceError(f"{path.with_suffix('.json')}: env_info has no env_id")
-    file_mode = env_info.get("env_kwargs", {}).get("control_mode") or (episodes[0].get("control_mode") if episodes else None)
+    with _reading(path):  # a damaged file raises anything from h5py or the json's values: one line
+        env_info, episodes = _episodes(path)
+        if cfg.count:
+            episodes = episodes[: cfg.count]
+        task = env_info.get("env_id")
+        if not task:
+            raise SourceError(f"{path.with_suffix('.json')}: env_info has no env_id")
+        file_mode = env_info.get("env_kwargs", {}).get("control_mode") or (episodes[0].get("control_mode") if episodes else None)
     try:
         h5 = h5py.File(path, "r")
     except OSError as e:
         raise SourceError(f"{path}: not a readable HDF5 file: {e}") from None
     with h5:
-        missing = [f"traj_{ep['episode_id']}" for ep in episodes if f"traj_{ep['episode_id']}" not in h5]
-        if missing:
-            raise SourceError(f"{path}: the json lists {missing[0]}, the file has no such group")
-        if not episodes:
-            raise SourceError(f"{path}: no trajectories")
-        first = h5[f"traj_{episodes[0]['episode_id']}"]
-        observed = "obs" in first and len(first["obs"]) > 0  # motion-planning files have an empty obs group
-        # bad input is refused before OUT is touched: a json that does not describe its h5, then each trajectory
-        check_file(h5, env_info, episodes, path, observed, whole_file=not cfg.count)
-        if not observed and file_mode != "pd_joint_pos":
-            raise SourceError(f"{path}: has no observations and its actions are in {file_mode}; only pd_joint_pos "
-                              f"files (motion planning) are replayed here")
-        control_mode = file_mode if observed else cfg.control_mode
-        _preflight(h5, episodes, observed, task, cfg.depth, path)
+        with _reading(path):
+            missing = [f"traj_{ep['episode_id']}" for ep in episodes if f"traj_{ep['episode_id']}" not in h5]
+            if missing:
+                raise SourceError(f"{path}: the json lists {missing[0]}, the file has no such group")
+            if not episodes:
+                raise SourceError(f"{path}: no trajectories")
+            first = h5[f"traj_{episodes[0]['episode_id']}"]
+            observed = "obs" in first and len(first["obs"]) > 0  # motion-planning files have an empty obs group
+            # bad input is refused before OUT is touched: a json that does not describe its h5, then each trajectory
+            check_file(h5, env_info, episodes, path, observed, whole_file=not cfg.count)
+            if not observed and file_mode != "pd_joint_pos":
+                raise SourceError(f"{path}: has no observations and its actions are in {file_mode}; only pd_joint_pos "
+                                  f"files (motion planning) are replayed here")
+            control_mode = file_mode if observed else cfg.control_mode
+            _preflight(h5, episodes, observed, task, cfg.depth, path)
         final = Path(cfg.out) / task
         old, out = begin_output(final, KIND, cfg.output_config(), cfg.overwrite, clear_task_output)  # out: final or staging
         if old is not None and old.complete:

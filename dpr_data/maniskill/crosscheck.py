@@ -16,6 +16,7 @@ is written:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import h5py
@@ -43,8 +44,10 @@ def _width(shape: tuple) -> int:
     return int(np.prod(shape[1:])) if len(shape) else 1
 
 
+@lru_cache(maxsize=32)
 def sim_layout(task: str, control_mode: str, robot: str | None) -> SimLayout | None:
-    """The simulator's layout, or None where this ManiSkill cannot make the task (a ManiSkill 2 id, missing assets)."""
+    """The simulator's layout, or None where this ManiSkill cannot make the task (a ManiSkill 2 id, missing assets).
+    Cached: the env is made once per process for each (task, control mode, robot)."""
     from .runtime import SimulatorError, check_task, make_env
 
     try:

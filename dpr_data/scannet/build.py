@@ -299,7 +299,7 @@ def build_scannet(cfg: BuildScanNetConfig) -> BuildReport:
         elif split in kept:
             tables.append(old_index.filter(pc.equal(old_index["split"], split)).cast(INDEX_SCHEMA))
     if not any(r.num_samples for r in manifest.splits.values()):
-        write_manifest(out, manifest)  # left incomplete: a rerun with other options or sources is not refused
+        write_manifest(out, manifest)  # left incomplete, with each scene's record: a rerun resumes
         first = f"; the first failure: {errors[0]}" if errors else ""
         raise BuildFailed(f"{final}: the build wrote no frames ({_nothing_written(scenes, manifest, cfg)}){first}")
     _remove_stale_shards(out, manifest)

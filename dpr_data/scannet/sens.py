@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from ..errors import SourceError, UnsupportedFormatError
+from ..quiet import c_stderr
 
 SENS_VERSION = 4
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
@@ -105,8 +106,8 @@ def read_header(f: BinaryIO, path: Path) -> SensHeader:
         raise SourceError(f"{path}: corrupt header: depth_shift {shift}")
     rest = os.fstat(f.fileno()).st_size - f.tell()
     if n > rest // _FRAME_HEADER.size:
-        raise SourceError(f"{path}: corrupt header: it claims {n} frames, but the {rest} bytes after it hold at most "
-                          f"{rest // _FRAME_HEADER.size} frame records (a damaged frame count, or a truncated file)")
+        raise SourceError(f"{path}: truncated, or its frame count is damaged: the header claims {n} frames, the "
+                          f"{rest} bytes after it hold at most {rest // _FRAME_HEADER.size} frame records")
     return SensHeader(
         version=version,
         sensor_name=name,
@@ -211,9 +212,11 @@ def decode_color(
     if compression == "jpeg":
         flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
                 8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
-        if img is None:
-            raise SourceError(f"{where}: undecodable JPEG colour ({len(data)} bytes)")
+        with c_stderr() as printed:  # libjpeg reports damage by printing it
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+        if img is None or printed():
+            why = f": {printed()}" if printed() else ""
+            raise SourceError(f"{where}: undecodable JPEG colour ({len(data)} bytes){why}")
         expect = (-(-height // reduce), -(-width // reduce))
         if img.shape[:2] != expect:
             raise SourceError(f"{where}: colour is {img.shape[1]}x{img.shape[0]} reduced, expected "
@@ -224,8 +227,9 @@ def decode_color(
             raise SourceError(f"{where}: raw colour has {len(data)} bytes, expected {width * height * 3}")
         img = np.frombuffer(data, np.uint8).reshape(height, width, 3)[:, :, ::-1]
     elif compression == "png":
-        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-        if img is None or img.shape[:2] != (height, width):
+        with c_stderr() as printed:
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        if img is None or printed() or img.shape[:2] != (height, width):
             raise SourceError(f"{where}: undecodable PNG colour ({len(data)} bytes)")
     else:
         raise UnsupportedFormatError(f"{where}: colour compression '{compression}' is not supported")

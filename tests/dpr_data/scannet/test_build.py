@@ -112,9 +112,11 @@ def test_samples_and_drops(sample_source, tmp_path):
     for sid, split in (("scene0000_00", "train"), ("scene0011_00", "val")):
         s = r.manifest.scenes[sid]
         assert (s.split, s.frames_read, s.frames_written, s.dropped) == (split, 11, 10, {"invalid_pose": 1})
-    r = build_scannet(cfg(sample_source, tmp_path / "d", max_invalid_depth=0.0))
-    s = r.manifest.scenes["scene0000_00"]
-    assert s.frames_written == 0 and s.dropped == {"invalid_depth": 10, "invalid_pose": 1}
+    with pytest.raises(BuildFailed, match=r"wrote no frames .* 20 dropped for invalid_depth, 2 dropped for invalid_pose"):
+        build_scannet(cfg(sample_source, tmp_path / "d", max_invalid_depth=0.0))
+    m = read_manifest(tmp_path / "d")  # the drops are recorded; the build is left incomplete
+    s = m.scenes["scene0000_00"]
+    assert not m.complete and s.frames_written == 0 and s.dropped == {"invalid_depth": 10, "invalid_pose": 1}
 
 
 def test_rerun_is_up_to_date_and_repairs_a_damaged_shard(sample_source, tmp_path):
@@ -193,12 +195,14 @@ def test_truncated_wrong_version_and_missing_scans(source_copy, tmp_path):
     data[0] = 3
     b.write_bytes(bytes(data))
     (scans / "scene0001_00").mkdir()  # a scene folder with nothing in it
-    r = build_scannet(cfg(source_copy, tmp_path / "o"))
-    errs = {sid: s.error for sid, s in r.manifest.scenes.items()}
+    with pytest.raises(BuildFailed, match=r"wrote no frames \(3 scene\(s\) found, .* 3 failed"):
+        build_scannet(cfg(source_copy, tmp_path / "o"))  # every scene failed: nothing was written
+    m = read_manifest(tmp_path / "o")
+    errs = {sid: s.error for sid, s in m.scenes.items()}
     assert "scene0011_00.sens: truncated at frame" in errs["scene0011_00"]
     assert "scene0000_00.sens: .sens format version 3, expected 4" in errs["scene0000_00"]
     assert "scene0001_00.sens: missing" in errs["scene0001_00"]
-    assert len(r.errors) == 3 and r.manifest.complete
+    assert not m.complete  # a rerun (once the scans are repaired) resumes it
 
 
 def test_on_error_fail_stops_at_the_first(source_copy, tmp_path):

@@ -118,7 +118,7 @@ def test_a_damaged_frame_count_or_payload_size_is_named_as_such(tmp_path):
     with SensReader(p) as r:
         count_at = r.header.frames_offset - 8  # the uint64 frame count ends the header
         first_frame = r.header.frames_offset
-    for byte, message in [(7, r"corrupt header: it claims \d+ frames, but the \d+ bytes after it hold at most \d+ frame"),
+    for byte, message in [(7, r"truncated, or its frame count is damaged: the header claims \d+ frames, the \d+ bytes after it hold at most \d+ frame"),
                           (0, r"truncated at frame 3: the header claims 4 frames, the file ends after 3")]:
         data = bytearray(good)
         data[count_at + byte] ^= 0x80 if byte == 7 else 0x07  # 3 -> a huge count / 3 -> 4
