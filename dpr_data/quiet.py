@@ -14,6 +14,7 @@ The cost is a handful of system calls per decode (microseconds, against a millis
 from __future__ import annotations
 
 import os
+import re
 import sys
 import threading
 from collections.abc import Callable, Iterator
@@ -31,9 +32,15 @@ def _sink() -> int:
     return _SINK[1]
 
 
+# what the codecs print (libjpeg, libpng, OpenCV's imdecode); any other line is another thread's and is passed on
+CODEC_LINE = re.compile(r"jpeg|libpng|\bpng\b|corrupt|premature end|marker|huffman|imdecode|bogus|crc", re.I)
+
+
 @contextmanager
 def c_stderr() -> Iterator[Callable[[], str]]:
-    """Redirect fd 2 while the block runs; yields a function returning what was printed (stripped, one line)."""
+    """Redirect fd 2 while the block runs; yields a function returning what the codecs printed (one line).
+    Lines that do not look like a codec's (another thread's progress bar or log) are written to the real stderr
+    afterwards. Without a usable fd 2 (closed), the block runs unredirected."""
     text = ""
 
     def printed() -> str:
@@ -44,19 +51,30 @@ def c_stderr() -> Iterator[Callable[[], str]]:
             sys.stderr.flush()
         except (AttributeError, ValueError, OSError):
             pass
-        sink = _sink()
-        if hasattr(os, "memfd_create"):
-            os.ftruncate(sink, 0)
-        os.lseek(sink, 0, os.SEEK_SET)
-        saved = os.dup(2)
-        os.dup2(sink, 2)
+        saved = None
         try:
+            try:
+                sink = _sink()
+                if hasattr(os, "memfd_create"):
+                    os.ftruncate(sink, 0)
+                os.lseek(sink, 0, os.SEEK_SET)
+                saved = os.dup(2)
+                os.dup2(sink, 2)
+            except OSError:
+                if saved is not None:
+                    os.close(saved)
+                saved = None
             yield printed
         finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-            size = os.lseek(sink, 0, os.SEEK_END)
-            if size and hasattr(os, "memfd_create"):
-                os.lseek(sink, 0, os.SEEK_SET)
-                raw = os.read(sink, min(size, 4096)).decode("utf-8", "replace")
-                text = " ".join(raw.split())
+            if saved is not None:
+                os.dup2(saved, 2)
+                size = os.lseek(sink, 0, os.SEEK_END)
+                if size and hasattr(os, "memfd_create"):
+                    os.lseek(sink, 0, os.SEEK_SET)
+                    raw = os.read(sink, size).decode("utf-8", "replace")
+                    codec = [ln for ln in raw.splitlines() if CODEC_LINE.search(ln)]
+                    other = [ln for ln in raw.splitlines() if ln.strip() and not CODEC_LINE.search(ln)]
+                    text = " ".join(" ".join(codec).split())[:500]
+                    if other:
+                        os.write(saved, ("\n".join(other) + "\n").encode())
+                os.close(saved)

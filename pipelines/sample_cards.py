@@ -49,6 +49,10 @@ def main() -> int:
     ap.add_argument("--demos-file", type=Path, default=DEMOS_FILE, help="the ManiSkill trajectory file")
     a = ap.parse_args()
     work, dest, demos_file = a.work.absolute(), a.dest.absolute(), a.demos_file.absolute()
+    os.chdir(REPO)
+    # given relatively (../shared/fixtures/... in every clone beside it), so index.parquet's per-trajectory
+    # `source` column, and with it the index's checksum in the card, is the same in every clone
+    demos_file = Path(os.path.relpath(demos_file))
     try:
         for name, out in build_samples(work, demos_file).items():
             write_card(out)

@@ -78,6 +78,16 @@ def ms3_demos(tmp_path_factory) -> Path:
     return _converted(MS3_FILE, tmp_path_factory)
 
 
+def interruptible(cmd, **kw):
+    """subprocess.Popen of `cmd` in a new process group with SIGINT at its default (a background job, as the test
+    run may be, inherits SIGINT ignored: Ctrl-C would then do nothing), stderr captured as text."""
+    import signal
+    import subprocess
+
+    return subprocess.Popen(cmd, start_new_session=True, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL), **kw)
+
+
 def ctrl_c(proc, deadline_s: float = 60) -> tuple[int, list[str], list[int]]:
     """Send SIGINT to the process group of `proc` (started with start_new_session=True and stderr=PIPE, text), as a
     terminal's Ctrl-C does: (exit code, stderr lines, pids of the group still alive afterwards, zombies aside)."""

@@ -55,6 +55,9 @@ def iter_span(root: ShardRoot, span: ShardSpan) -> Iterator[tuple[str, dict[str,
             yield key, members
 
 
+MAKE_UP_PASSES = 2  # extra passes over the rank's share a worker may read to make up for undecodable samples
+
+
 class _Stream(IterableDataset):
     def __init__(self, root: ShardRoot, shards: list[tuple[str, int]], transform: Callable[[str, dict, np.random.Generator], dict],
                  collate: Callable[[list[dict]], dict], *, batch_size: int, seed: int, epoch: int, rank: int,
@@ -87,12 +90,13 @@ class _Stream(IterableDataset):
             return
         # Samples lost to damage are made up for from the rank's whole share (this worker's part first, then the
         # others'), so the policy is the same for any worker count: skip and count each damaged sample once (on
-        # the pass over its own worker's part), and fail only when a pass over the whole share decodes nothing.
+        # the pass over its own worker's part), and fail when a pass over the whole share decodes nothing or when
+        # MAKE_UP_PASSES passes over it have not made up the loss (most of the share is undecodable).
         share = own + [s for k in range(1, self.num_workers)
                        for s in plan_worker(self.shards, worker=(w + k) % self.num_workers, **plan)]
         skip = self.skip_batches[w]
         batch: list[dict] = []
-        done, first = 0, True
+        done, first, passes = 0, True, 0
         while True:
             produced = 0
             samples = self._samples(own if first else share, rng, count=first)
@@ -111,6 +115,11 @@ class _Stream(IterableDataset):
             if produced == 0 and not first:
                 raise DecodeError(f"{self.root}: no decodable sample in rank {self.rank}'s share of the split "
                                   f"({len(share)} shard spans; see the warnings above)")
+            passes += not first
+            if passes == MAKE_UP_PASSES:
+                raise DecodeError(f"{self.root}: worker {w} made {done} of its {n_batches} batches after "
+                                  f"{MAKE_UP_PASSES} extra passes over rank {self.rank}'s share: most of it is "
+                                  "undecodable (see the warnings above)")
             first = False
 
     def _skipped(self, what: str, err: Exception, n: int = 1, count: bool = True) -> None:

@@ -15,6 +15,7 @@ is written:
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -44,8 +45,19 @@ def _width(shape: tuple) -> int:
     return int(np.prod(shape[1:])) if len(shape) else 1
 
 
+def _widths(tree, prefix: str = "") -> dict[str, int]:
+    """Entry -> width of a (batched) observation dict; nested dicts (a target controller's state) by path."""
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_widths(v, f"{prefix}{k}/"))
+        elif hasattr(v, "shape"):
+            out[f"{prefix}{k}"] = _width(tuple(v.shape))
+    return out
+
+
 @lru_cache(maxsize=32)
-def sim_layout(task: str, control_mode: str, robot: str | None) -> SimLayout | None:
+def sim_layout(task: str, control_mode: str, robot: str | None, seed: int = 0) -> SimLayout | None:
     """The simulator's layout, or None where this ManiSkill cannot make the task (a ManiSkill 2 id, missing assets).
     Cached: the env is made once per process for each (task, control mode, robot)."""
     from .runtime import SimulatorError, check_task, make_env
@@ -59,9 +71,9 @@ def sim_layout(task: str, control_mode: str, robot: str | None) -> SimLayout | N
         kw["robot_uids"] = robot
     env = make_env(task, **kw)
     try:
-        obs, _ = env.reset(seed=0)
+        obs, _ = env.reset(seed=seed)  # the file's first episode's seed: a task whose actors vary by episode (YCB)
         state = env.unwrapped.get_state_dict()
-        tree = {k: {n: _width(tuple(v.shape)) for n, v in obs[k].items()} for k in ("agent", "extra")}
+        tree = {k: _widths(obs[k]) for k in ("agent", "extra")}
         return SimLayout(action_dim=int(np.prod(env.action_space.shape)), agent=tree["agent"], extra=tree["extra"],
                          actors=set(state.get("actors", {})), articulations=set(state.get("articulations", {})))
     finally:
@@ -90,7 +102,7 @@ def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, 
     `whole_file`: every episode of the json is converted (not --count), so the h5 must have no others."""
     js = path.with_suffix(".json")
     ids = [int(ep["episode_id"]) for ep in episodes]
-    dup = sorted({i for i in ids if ids.count(i) > 1})
+    dup = sorted(i for i, n in Counter(ids).items() if n > 1)
     if dup:
         raise SourceError(f"{js}: lists episode {dup[0]} more than once")
     if whole_file:
@@ -117,6 +129,9 @@ def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, 
         raise SourceError(f"{path}: trajectories have different action widths {sorted(dims)}")
     first_id = episodes[0]["episode_id"]
     first = h5[f"traj_{first_id}"]
+    if observed and not isinstance(first["obs"], h5py.Group):
+        raise SourceError(f"{path}:traj_{first_id}: obs is one flat array (obs_mode state); convert-demos needs the "
+                          "camera observations of an rgb/rgbd file (replay with ManiSkill's tool: -o rgb)")
     if obs_mode is not None:
         if obs_mode == "none" and observed:
             raise SourceError(f"{js}: says obs_mode 'none', but {path}:traj_{first_id} has observations "
@@ -131,7 +146,9 @@ def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, 
         return
     (dim,) = dims
     task, robot = env_info.get("env_id"), kwargs.get("robot_uids")
-    layout = sim_layout(task, control_mode, robot if isinstance(robot, str) else None) if simulator else None
+    seed = episodes[0].get("episode_seed", (episodes[0].get("reset_kwargs") or {}).get("seed", 0))
+    seed = int(np.asarray(seed if seed is not None else 0).reshape(-1)[0])
+    layout = sim_layout(task, control_mode, robot if isinstance(robot, str) else None, seed) if simulator else None
     who = f"{task}'s {robot or 'default robot'}"
     if layout is None:
         qpos = first["obs/agent/qpos"].shape if observed and "agent/qpos" in first["obs"] else None
@@ -155,9 +172,9 @@ def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, 
             if part not in first["obs"]:
                 continue
             sim = getattr(layout, part)
-            for name, d in first["obs"][part].items():
-                if not isinstance(d, h5py.Dataset):
-                    continue
+            entries: dict[str, h5py.Dataset] = {}
+            first["obs"][part].visititems(lambda n, o: entries.setdefault(n, o) if isinstance(o, h5py.Dataset) else None)
+            for name, d in entries.items():
                 if name not in sim:
                     raise SourceError(f"{js}: says env {task}, which has no obs/{part}/{name}, but "
                                       f"{path}:traj_{first_id} has one")

@@ -24,7 +24,7 @@ from ..errors import SourceError
 from ..shards.manifest import write_json_atomic
 from ..shards.writer import TarFileWriter
 from .align import AlignPlan, depth_to_millimetres
-from .sens import FrameEntry, decode_color, decode_depth
+from .sens import DamagedFrame, FrameEntry, decode_color, decode_depth
 from .source import SceneSource, open_scan
 
 DEPTH_UNIT = 0.001  # metres per stored depth unit
@@ -153,8 +153,12 @@ def process_chunk(task: ChunkTask) -> ChunkResult:
             if invalid > task.options.max_invalid_depth:
                 dropped["invalid_depth"] += 1
                 continue
-            color = decode_color(raw.color_bytes, h.color_compression, h.color_width, h.color_height,
-                                 plan.color_reduce, where)
+            try:
+                color = decode_color(raw.color_bytes, h.color_compression, h.color_width, h.color_height,
+                                     plan.color_reduce, where)
+            except DamagedFrame:
+                dropped["damaged_color"] += 1
+                continue
             depth_mm = plan.depth(depth_to_millimetres(depth, h.depth_shift))
             members = encode_frame(scene.scene_id, entry, plan.color(color), depth_mm, plan.intrinsics,
                                    task.options.jpeg_quality)

@@ -200,6 +200,10 @@ class SensReader:
         return RawFrame(entry, data[: entry.color_size], data[entry.color_size :])
 
 
+class DamagedFrame(SourceError):
+    """A payload that decodes, but that its codec reports as damaged: its frame is dropped and counted."""
+
+
 def decode_color(
     data: bytes, compression: str, width: int, height: int, reduce: int = 1, where: str = ""
 ) -> np.ndarray:
@@ -214,9 +218,11 @@ def decode_color(
                 8: cv2.IMREAD_REDUCED_COLOR_8}[reduce]
         with c_stderr() as printed:  # libjpeg reports damage by printing it
             img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
-        if img is None or printed():
+        if img is None:
             why = f": {printed()}" if printed() else ""
             raise SourceError(f"{where}: undecodable JPEG colour ({len(data)} bytes){why}")
+        if printed():  # decoded, but libjpeg found the data damaged: the frame is dropped, not the scene
+            raise DamagedFrame(f"{where}: damaged JPEG colour ({printed()})")
         expect = (-(-height // reduce), -(-width // reduce))
         if img.shape[:2] != expect:
             raise SourceError(f"{where}: colour is {img.shape[1]}x{img.shape[0]} reduced, expected "

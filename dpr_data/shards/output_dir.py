@@ -4,9 +4,9 @@ A folder built with other options is refused, naming the options that differ, un
 only what a build writes is removed (the caller's `clear`), never the user's other files.
 
 `--overwrite` of a different build never destroys it before the new one has succeeded (`begin_output` /
-`commit_output`): the new build is made in a staging folder beside OUT (`.<name>.overwrite`), resumable there,
+`commit_output`): the new build is made in a staging folder inside OUT (`OUT/.overwrite/`), resumable there,
 and swapped in only once complete. A failed or interrupted overwrite leaves the previous build byte-identical;
-a swap interrupted half-way is finished by the next run.
+a swap interrupted at any point is finished by the next run.
 """
 
 from __future__ import annotations
@@ -62,9 +62,14 @@ def prepare_output(out: Path, kind: str, config: dict, overwrite: bool, clear: C
     return None
 
 
+OVERWRITE = ".overwrite"  # inside OUT: the same filesystem (renames), no write access needed above OUT
+SWAPPING, CLEARED = ".swapping", ".cleared"  # markers in the staging folder: a swap begun, the old build removed
+
+
 def overwrite_staging(out: Path) -> Path:
-    """Where an --overwrite builds before it replaces OUT: a hidden folder beside it (the same filesystem)."""
-    return out.parent / f".{out.name}.overwrite"
+    """Where an --overwrite builds before it replaces OUT's build: a hidden folder inside OUT, which no build's
+    `clear` touches (the user's other files in OUT stay too)."""
+    return Path(out).absolute() / OVERWRITE
 
 
 def begin_output(out: Path, kind: str, config: dict, overwrite: bool,
@@ -72,41 +77,47 @@ def begin_output(out: Path, kind: str, config: dict, overwrite: bool,
     """(manifest of an earlier build to resume or None, the folder to build in). That folder is OUT itself, or,
     when --overwrite would replace a different build, the staging folder (see the module doc); pass it to
     commit_output once the build is complete."""
+    out = Path(out)
     stage = overwrite_staging(out)
     if stage.is_dir():
+        if (stage / SWAPPING).exists():  # killed during a swap: finish it first, whatever this run's options
+            commit_output(stage, out, clear)
+        else:
+            try:
+                staged = read_manifest(stage)
+            except ShardError:
+                staged = None
+            if staged is not None and staged.kind == kind and staged.config == config:
+                if staged.complete:  # complete, killed before its swap began
+                    commit_output(stage, out, clear)
+                    return prepare_output(out, kind, config, False, clear), out
+                return prepare_output(stage, kind, config, True, clear), stage  # resume the staged build
+            shutil.rmtree(stage)  # a staged build of other options, never swapped in: superseded
+    if overwrite and out.is_dir() and (out / MANIFEST_NAME).exists():
         try:
-            staged = read_manifest(stage)
-        except ShardError:
-            staged = None
-        if staged is not None and staged.kind == kind and staged.config == config:
-            if staged.complete:  # killed during its swap: finish it
-                commit_output(stage, out, clear)
-                return prepare_output(out, kind, config, False, clear), out
-            return prepare_output(stage, kind, config, True, clear), stage  # resume the staged build
-        shutil.rmtree(stage)  # a staged build of other options: superseded
-    if overwrite and out.is_dir() and any(out.iterdir()):
-        try:
-            old = read_manifest(out) if (out / MANIFEST_NAME).exists() else None
+            old = read_manifest(out)
         except ShardError:
             old = None
         if old is None or old.kind != kind or old.config != config:
-            if old is None and not (out / MANIFEST_NAME).exists():
-                prepare_output(out, kind, config, overwrite, clear)  # a folder that holds no build: cleared as before
-                return None, out
             return prepare_output(stage, kind, config, True, clear), stage
     return prepare_output(out, kind, config, overwrite, clear), out
 
 
 def commit_output(target: Path, out: Path, clear: Callable[[Path], None]) -> None:
-    """Swap a complete staged build into OUT (nothing to do when it was built in OUT itself): the previous build's
-    files go (only what a build writes: `clear`), the new ones are moved in with the manifest last, so a swap
-    killed half-way is finished by the next run (begin_output)."""
-    if Path(target) == Path(out):
+    """Swap a complete staged build into OUT (nothing to do when it was built in OUT itself). Restartable at any
+    point: a marker says the swap has begun (a rerun finishes it), the previous build's files are removed (only
+    what a build writes: `clear`, repeated until a second marker says it is done, so no stale shard survives), then
+    the new files are moved in with the manifest last and the staging folder removed."""
+    target, out = Path(target), Path(out)
+    if target.absolute() == out.absolute():
         return
-    if (out / MANIFEST_NAME).exists():  # the previous build: only now is it removed
+    (target / SWAPPING).touch()
+    if not (target / CLEARED).exists():
         clear(out)
-    out.mkdir(parents=True, exist_ok=True)
-    files = sorted((p for p in target.rglob("*") if p.is_file()), key=lambda p: p.name == MANIFEST_NAME)
+        (target / CLEARED).touch()
+    markers = {target / SWAPPING, target / CLEARED}
+    files = sorted((p for p in target.rglob("*") if p.is_file() and p not in markers),
+                   key=lambda p: (p.parent == target and p.name == MANIFEST_NAME, str(p)))
     for p in files:
         dst = out / p.relative_to(target)
         dst.parent.mkdir(parents=True, exist_ok=True)

@@ -42,7 +42,7 @@ class EvalOptions:
 
 
 # what a --resume may change: how the run executes, not what it computes
-RESUMABLE = ("resume", "progress", "device", "num_workers")
+RESUMABLE = ("resume", "progress", "device", "num_workers", "evaluation", "eval_every")
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ import webdataset as wds
 from dpr_data.loaders.decode import decode_member
 from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
 from dpr_data.shards.verify import verify
-from tests.conftest import ctrl_c
+from tests.conftest import ctrl_c, interruptible
 
 
 def tree_bytes(d: Path) -> dict[str, bytes]:
@@ -118,8 +118,7 @@ def test_ctrl_c_mid_collection_is_one_line_and_a_rerun_resumes_to_the_same_bytes
     ref_dir, _ = pickcube
     cmd = [sys.executable, "-m", "dpr_data.cli", "collect-demos", "--task", "PickCube-v1", "--out", str(tmp_path),
            "--num-trajectories", "3", "--no-progress"]
-    proc = subprocess.Popen(cmd + ["--workers", "2"], start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+    proc = interruptible(cmd + ["--workers", "2"], stdout=subprocess.DEVNULL)
     staging = tmp_path / "PickCube-v1" / ".staging"
     deadline = time.time() + 300
     while not list(staging.glob("attempt-*.json")) and time.time() < deadline and proc.poll() is None:

@@ -250,7 +250,11 @@ def test_a_failed_overwrite_keeps_the_previous_demos_and_a_rerun_replaces_them(t
     out = tmp_path / "out"
     convert(MS3, out, count=2)
     task = out / "PickCube-v1"
-    before = {p.relative_to(task): p.read_bytes() for p in task.rglob("*") if p.is_file()}
+    def build_files():
+        return {p.relative_to(task): p.read_bytes() for p in task.rglob("*")
+                if p.is_file() and p.relative_to(task).parts[0] != ".overwrite"}
+
+    before = build_files()
 
     def full_disk(*a, **k):
         raise OSError(28, "No space left on device")
@@ -258,7 +262,7 @@ def test_a_failed_overwrite_keeps_the_previous_demos_and_a_rerun_replaces_them(t
     monkeypatch.setattr(convert_module, "write_task_output", full_disk)
     with pytest.raises(OSError):
         convert(MS3, out, count=3, overwrite=True)
-    assert {p.relative_to(task): p.read_bytes() for p in task.rglob("*") if p.is_file()} == before
+    assert build_files() == before
     monkeypatch.undo()
     m = convert(MS3, out, count=3, overwrite=True)
-    assert m.trajectories == 3 and verify(task).ok and not (out / ".PickCube-v1.overwrite").exists()
+    assert m.trajectories == 3 and verify(task).ok and not (task / ".overwrite").exists()

@@ -33,8 +33,9 @@ def cfg(src, out, **kw) -> BuildScanNetConfig:
 
 
 def tree_bytes(out: Path) -> dict[str, bytes]:
-    """Every file a build left, by relative path."""
-    return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    """Every file a build left, by relative path (an --overwrite in progress, OUT/.overwrite/, aside)."""
+    return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
+            if p.is_file() and not p.relative_to(out).as_posix().startswith(".overwrite/")}
 
 
 @pytest.fixture(scope="module")
@@ -282,7 +283,7 @@ def test_a_failed_or_killed_overwrite_leaves_the_previous_build_byte_identical(s
     cmd = [sys.executable, "-m", "dpr_data.cli", "build-scannet", str(source_copy), str(out), "--frame-skip", "1",
            "--shard-max-samples", "8", "--workers", "1", "--no-progress", "--overwrite"]
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    stage = tmp_path / ".o.overwrite"
+    stage = out / ".overwrite"
     deadline = time.time() + 60
     while not list((stage / STAGING).glob("*/*.json")) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.01)
@@ -297,27 +298,42 @@ def test_a_failed_or_killed_overwrite_leaves_the_previous_build_byte_identical(s
     assert got.pop("notes.txt") == b"mine" and got == tree_bytes(ref) and not stage.exists()
 
 
-def test_a_swap_killed_half_way_is_finished_by_the_next_run(sample_source, tmp_path, monkeypatch):
+@pytest.mark.parametrize("when", ["clearing", "moving", "moving, then other options"])
+def test_a_swap_killed_at_any_point_is_finished_by_the_next_run(when, sample_source, tmp_path, monkeypatch):
+    import dpr_data.scannet.build as build_module
     import dpr_data.shards.output_dir as output_dir
 
     out, ref = tmp_path / "o", tmp_path / "ref"
-    build_scannet(cfg(sample_source, out))
+    build_scannet(cfg(sample_source, out, frame_skip=1, shard_max_samples=4))  # many shards: stale ones would show
     build_scannet(cfg(sample_source, ref, frame_skip=3))
-    real, moved = os.replace, []
+    real_replace, real_clear, calls = os.replace, build_module._clear_output, []
 
     def dying_replace(a, b):
-        if len(moved) == 2:
-            raise KeyboardInterrupt  # as if killed after two files were swapped in
-        moved.append(a)
-        real(a, b)
+        if ".overwrite" in Path(a).parts and ".overwrite" not in Path(b).parts:  # a move into OUT
+            if len(calls) == 2:
+                raise KeyboardInterrupt  # as if killed after two files were swapped in
+            calls.append(a)
+        real_replace(a, b)
 
-    monkeypatch.setattr(output_dir.os, "replace", dying_replace)
+    def dying_clear(d):
+        (d / "manifest.json").unlink()  # the clear functions remove the manifest first
+        raise KeyboardInterrupt
+
+    if when == "clearing":
+        monkeypatch.setattr(build_module, "_clear_output", dying_clear)
+    else:
+        monkeypatch.setattr(output_dir.os, "replace", dying_replace)
     with pytest.raises(KeyboardInterrupt):
         build_scannet(cfg(sample_source, out, frame_skip=3, overwrite=True))
-    monkeypatch.setattr(output_dir.os, "replace", real)
-    r = build_scannet(cfg(sample_source, out, frame_skip=3, overwrite=True))
-    assert tree_bytes(out) == tree_bytes(ref) and verify(out).ok and r.manifest.complete
-    assert not (tmp_path / ".o.overwrite").exists()
+    monkeypatch.setattr(build_module, "_clear_output", real_clear)
+    monkeypatch.setattr(output_dir.os, "replace", real_replace)
+    if when.endswith("other options"):  # the swap is finished first, then this run's options are judged
+        with pytest.raises(OutputError, match="built with other options"):
+            build_scannet(cfg(sample_source, out, frame_skip=2))
+    else:
+        assert build_scannet(cfg(sample_source, out, frame_skip=3, overwrite=True)).manifest.complete
+    assert tree_bytes(out) == tree_bytes(ref) and verify(out).ok
+    assert not (out / ".overwrite").exists()
 
 
 def _rename_scene(src: Path, old: str, new: str) -> None:
@@ -355,12 +371,12 @@ def test_a_build_that_writes_nothing_fails_with_the_reason_counts(case, source_c
 
 @pytest.mark.parametrize("when", ["starting", "building"])
 def test_ctrl_c_with_several_workers_is_one_line_and_the_build_resumes(when, sample_source, tmp_path):
-    from tests.conftest import ctrl_c
+    from tests.conftest import ctrl_c, interruptible
 
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "dpr_data.cli", "build-scannet", str(sample_source), str(out), "--frame-skip", "1",
            "--shard-max-samples", "8", "--workers", "2", "--no-progress"]
-    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    proc = interruptible(cmd, stdout=subprocess.DEVNULL)
     deadline = time.time() + 60
     # "starting": as soon as the build has begun, while its workers are still importing; "building": mid-build
     while time.time() < deadline and proc.poll() is None and not (
