@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import multiprocessing
 import signal
+import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
@@ -35,12 +36,14 @@ def worker_pool(workers: int, initializer: Callable | None = None, initargs: tup
     """A spawn-context ProcessPoolExecutor of `workers` processes (see the module doc)."""
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start,
                                initargs=(initializer, initargs))
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    main = threading.current_thread() is threading.main_thread()  # only the main thread may set handlers
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     try:  # every worker starts now, with SIGINT ignored (inherited); spawn contexts would start them one by one later
         launch = getattr(pool, "_launch_processes", None)
         launch() if launch is not None else pool.submit(_noop)
     finally:
-        signal.signal(signal.SIGINT, previous)
+        if main:
+            signal.signal(signal.SIGINT, previous)
     try:
         yield pool
     except BaseException:

@@ -30,12 +30,13 @@ def test_every_subcommand_has_help_and_bad_paths_are_one_line(tmp_path):
         assert lines[0].startswith("dpr-train: error:") and "none" in lines[0]
 
 
-def test_the_wrong_kind_of_build_is_one_line_before_anything_is_created(sample_source, ms3_demos, tmp_path):
+def test_the_wrong_kind_of_build_is_one_line_before_anything_is_created(sample_source, ms3_demos, tmp_path, capsys):
     """Each trainer is handed the other kind of build: one line naming the folder and what it holds; no run folder."""
     from safetensors.torch import save_file
 
     from dpr_data.scannet.build import build_scannet
     from dpr_data.scannet.config import BuildScanNetConfig
+    from dpr_models.cli import main
     from dpr_models.encoders import resnet18_encoder
 
     scannet = tmp_path / "scannet"
@@ -50,7 +51,7 @@ def test_the_wrong_kind_of_build_is_one_line_before_anything_is_created(sample_s
         (("gradcam", "--data", ms3_demos, "--encoder", encoder), "holds ManiSkill demos"),
     ]:
         out = tmp_path / f"run-{args[0]}"
-        r = run(*args, "--out", out, *(() if args[0] == "gradcam" else ("--no-progress",)))
-        lines = r.stderr.strip().splitlines()
-        assert r.returncode == 1 and len(lines) == 1 and "Traceback" not in r.stderr, (args, r.stderr)
+        rc = main([*map(str, args), "--out", str(out), *(() if args[0] == "gradcam" else ("--no-progress",))])
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert rc == 1 and len(lines) == 1, (args, lines)
         assert holds in lines[0] and str(args[2]) in lines[0] and not out.exists(), (args, lines)
