@@ -18,7 +18,8 @@ interrupted ones resumed):
 Methods: scratch; supervised (a local ImageNet resnet18 file, --supervised-weights; skipped without it);
 instance (BYOL-style, our stand-in for the MoCo row), pixpro, dpr (pretrained here on the ScanNet shards);
 rgbd (RGBD fusion: a 4-channel encoder on RGB + depth, initialised like supervised when weights are given).
-Pri3D is listed with the paper's number only (not reimplemented).
+Pri3D is listed with the paper's number only (not reimplemented yet). The paper's numbers (Tables I and III)
+are printed beside ours (PAPER_TABLE_I, PAPER_TABLE_III).
 """
 
 from __future__ import annotations
@@ -43,9 +44,39 @@ METHODS = ("scratch", "supervised", "instance", "pixpro", "dpr", "rgbd")
 PRETRAINED = ("instance", "pixpro", "dpr")
 LABELS = {"scratch": "Scratch", "supervised": "ImageNet supervised", "instance": "Instance (BYOL; MoCo row)",
           "pixpro": "PixPro", "dpr": "DPR (ours)", "rgbd": "RGBD fusion", "pri3d": "Pri3D"}
-# The paper's Table I (success rates, %), keyed [method][task]. It could not be retrieved on this offline
-# machine: fill it from arXiv 2401.09038 (None prints as "n/a"; nothing here is invented).
-PAPER_TABLE_I: dict[str, dict[str, float | None]] = {m: {} for m in (*METHODS, "pri3d")}
+# The paper's Table I (arXiv 2401.09038): success rates (%) with proprioception injected, keyed [method][task] by the
+# paper's task names (its ManiSkill 2 tasks; ours are their ManiSkill 3 -v1 versions where they exist). The paper's
+# MoCo, PixPro and supervised encoders were pretrained on ImageNet, Pri3D and DPR on ScanNet; our `instance` row
+# (BYOL-form instance loss on ScanNet) is printed beside the paper's MoCo row until MoCo itself is built.
+PAPER_TASKS = ("PickCube", "StackCube", "PickSingleYCB", "Fill", "Hang", "Excavate")
+PAPER_TABLE_I: dict[str, dict[str, float]] = {
+    method: dict(zip(PAPER_TASKS, values)) for method, values in {
+        "scratch": (45, 91.3, 35.7, 42.5, 83.2, 20.1),
+        "supervised": (46.3, 92, 27.6, 61.3, 88.4, 19),
+        "moco": (71.3, 91.3, 40.7, 46.9, 82.7, 14),
+        "pixpro": (9.4, 90.1, 27.5, 67.5, 88.8, 13.6),
+        "rgbd": (60.1, 90.1, 28.2, 48.8, 85.7, 19.4),
+        "pri3d": (10.7, 90, 19.4, 57.4, 88.4, 17),
+        "dpr": (94.4, 92.6, 43.8, 73.2, 88.8, 21.3),
+    }.items()}
+PAPER_TABLE_I["instance"] = PAPER_TABLE_I["moco"]
+# Table III (proprioception injection), by proprio mode. Its caption says "average over six tasks", but its values
+# equal Table I's Fill column (with state), so they are shown for Fill only.
+PAPER_TABLE_III: dict[str, dict[str, dict[str, float]]] = {
+    "none": {"moco": {"Fill": 46.9}, "pri3d": {"Fill": 57.4}, "dpr": {"Fill": 64.0}},
+    "inject": {"moco": {"Fill": 50.7}, "pri3d": {"Fill": 61.3}, "dpr": {"Fill": 73.2}},
+}
+PAPER_TABLE_III["none"]["instance"] = PAPER_TABLE_III["none"]["moco"]
+PAPER_DEMOS = {"PickCube": 1000, "StackCube": 1000, "PickSingleYCB": 6500, "Fill": 190, "Hang": 190, "Excavate": 190}
+
+
+def paper_number(method: str, task: str, proprio: str) -> float | None:
+    """The paper's success rate (%) for a grid cell: Table I with proprioception injected, Table III's Fill values
+    without it; None where the paper reports none. `task` is an env id (PickCube-v1, Fill-v0, ...)."""
+    name = task.split("-")[0]
+    if proprio == "inject":
+        return PAPER_TABLE_I.get(method, {}).get(name)
+    return PAPER_TABLE_III.get(proprio, {}).get(method, {}).get(name)
 
 
 @dataclass(frozen=True)
@@ -244,16 +275,18 @@ def write_results(cfg: GridConfig, rows: list[dict]) -> None:
             cells = []
             for t in tasks:
                 vals = [r["success_rate"] for r in mine if r["task"] == t and r["success_rate"] is not None]
-                paper = PAPER_TABLE_I.get(method, {}).get(t) if proprio == "inject" else None
-                cells += [_cell(vals), "n/a" if paper is None else f"{paper:.1f}"]
+                paper = paper_number(method, t, proprio)
+                cells += [_cell(vals), "-" if paper is None else f"{paper:.1f}"]
             lines.append(f"| {LABELS[method]} | {proprio} | " + " | ".join(cells) + " |")
     n_eps = sorted({r["episodes"] for r in rows if r["episodes"]})
     lines += ["", f"Success rate (%, success_once: solved at any step, ManiSkill 2's criterion) of the best online "
                   f"evaluation of each run, mean ± sample std over seeds; {', '.join(map(str, n_eps))} evaluation "
                   "episodes per run, on reset seeds disjoint from the demos' (the best of a run is chosen on the same "
                   "episodes it is reported on, as the paper's protocol of keeping the best checkpoint does: an "
-                  f"optimistic estimate). Preset: {cfg.preset}. 'n/a': the paper's number is not filled in (see "
-                  "PAPER_TABLE_I in pipelines/paper_table.py)."]
+                  f"optimistic estimate). Preset: {cfg.preset}. Paper columns: Table I of arXiv 2401.09038 (ManiSkill 2 "
+                  "tasks; MoCo, PixPro and supervised pretrained on ImageNet, Pri3D and DPR on ScanNet; our instance "
+                  "row stands beside its MoCo row) and, without proprioception, its Table III (Fill only); '-': "
+                  "the paper reports none."]
     (out / "table.md").write_text("\n".join(lines) + "\n")
     plot(cfg, rows, tasks)
 

@@ -18,9 +18,21 @@ def test_grid_runs_tabulates_plots_and_resumes(ms3_demos, tmp_path, capsys):
     assert 0.0 <= float(rows[0]["success_rate"]) <= 1.0 and rows[0]["episodes"] == "1"
     table = (tmp_path / "grid" / "table.md").read_text()
     assert "| Scratch | inject |" in table and "PickCube-v1 (paper)" in table
+    assert next(ln for ln in table.splitlines() if ln.startswith("| Scratch | inject |")).rstrip().endswith("| 45.0 |")
     png = tmp_path / "grid" / "plots" / "PickCube-v1.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # a rerun finds every run finished: no training command, the same results
     assert main(cfg) == 0
     assert "$ dpr-train bc" not in capsys.readouterr().out
     assert list(csv.DictReader(open(tmp_path / "grid" / "results.csv"))) == rows
+
+
+def test_the_papers_numbers_stand_beside_ours():
+    from paper_table import PAPER_TABLE_I, PAPER_TASKS, paper_number
+
+    assert set(PAPER_TASKS) == {"PickCube", "StackCube", "PickSingleYCB", "Fill", "Hang", "Excavate"}
+    assert all(len(v) == 6 for v in PAPER_TABLE_I.values())
+    assert paper_number("dpr", "PickCube-v1", "inject") == 94.4 and paper_number("pixpro", "PickCube-v1", "inject") == 9.4
+    assert paper_number("scratch", "Excavate-v0", "inject") == 20.1 and paper_number("rgbd", "StackCube-v1", "inject") == 90.1
+    assert paper_number("dpr", "Fill-v0", "none") == 64.0 and paper_number("pri3d", "Fill-v0", "inject") == 57.4
+    assert paper_number("dpr", "PickCube-v1", "none") is None and paper_number("dpr", "NoSuch-v1", "inject") is None
