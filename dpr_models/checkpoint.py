@@ -2,7 +2,8 @@
 
     <dir>/config.json          the run's resolved config
     <dir>/model.safetensors    every parameter and buffer (online and momentum branches)
-    <dir>/encoder.safetensors  the online encoder alone (what BC finetuning loads)
+    <dir>/encoder.safetensors  the online encoder alone (what BC finetuning loads), in torchvision resnet18's
+                               key layout (torchvision, timm and others load it with strict=False: no fc)
     <dir>/optimizer.safetensors  the optimizer's tensors, by parameter index
     <dir>/rng.safetensors      torch's CPU (and CUDA) generator states
     <dir>/state.json           step, epoch, the loader's state, anything else the trainer keeps
@@ -60,7 +61,8 @@ def save_checkpoint(directory: Path, model: torch.nn.Module, encoder: torch.nn.M
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     save_file(_contiguous(model.state_dict()), str(tmp / "model.safetensors"))
-    save_file(_contiguous(encoder.state_dict()), str(tmp / "encoder.safetensors"))
+    enc = encoder.torchvision_state_dict() if hasattr(encoder, "torchvision_state_dict") else encoder.state_dict()
+    save_file(_contiguous(enc), str(tmp / "encoder.safetensors"))  # torchvision's key layout (encoders.py)
     params = [p for g in optimizer.param_groups for p in g["params"]]
     opt = {f"{i}.{k}": v for i, p in enumerate(params) for k, v in optimizer.state.get(p, {}).items()
            if isinstance(v, torch.Tensor)}

@@ -12,6 +12,9 @@ from pathlib import Path
 import torch
 import torchvision
 
+# body.N of our Sequential is torchvision resnet18's module NAMES[N] (relu and maxpool have no weights)
+NAMES = ("conv1", "bn1", None, None, "layer1", "layer2", "layer3", "layer4")
+
 
 class ResNet18Encoder(torch.nn.Module):
     out_channels = 512
@@ -32,6 +35,12 @@ class ResNet18Encoder(torch.nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) -> (B, 512, ceil(H/32), ceil(W/32))."""
         return self.body(x)
+
+    def torchvision_state_dict(self) -> dict[str, torch.Tensor]:
+        """The weights under torchvision resnet18's names (`conv1.weight`, `layer1.0.bn1.running_mean`, ...; no
+        `fc`): what encoder.safetensors holds, so `torchvision.models.resnet18().load_state_dict(load_file(p),
+        strict=False)` (and timm, and any code that takes torchvision weights) loads it with only fc.* missing."""
+        return {f"{NAMES[int(k.split('.')[1])]}.{k.split('.', 2)[2]}": v for k, v in self.state_dict().items()}
 
 
 def load_state(path: str | Path) -> dict[str, torch.Tensor]:
@@ -54,15 +63,15 @@ def resolve_encoder_weights(path: str | Path) -> Path:
 
 
 def resnet18_encoder(in_channels: int = 3, weights: str | Path | None = None) -> ResNet18Encoder:
-    """A ResNet18 encoder; `weights` may be our encoder.safetensors or a torchvision resnet18 state dict.
+    """A ResNet18 encoder; `weights` may be our encoder.safetensors (torchvision's names; files written before in
+    our `body.N` names load too) or any torchvision resnet18 state dict.
     RGB weights loaded into the 4-channel variant keep their RGB filters; the depth filter is their mean."""
     enc = ResNet18Encoder(in_channels)
     if weights is not None:
         state = load_state(weights)
-        if any(k.startswith("conv1.") for k in state):  # torchvision's names -> ours
-            names = ["conv1", "bn1", None, None, "layer1", "layer2", "layer3", "layer4"]
-            state = {f"body.{names.index(k.split('.')[0])}.{k.split('.', 1)[1]}": v for k, v in state.items()
-                     if k.split(".")[0] in names}
+        if any(k.startswith("conv1.") for k in state):  # torchvision's names (what we write) -> ours
+            state = {f"body.{NAMES.index(k.split('.')[0])}.{k.split('.', 1)[1]}": v for k, v in state.items()
+                     if k.split(".")[0] in NAMES}
         w = state.get("body.0.weight")
         if w is not None and w.shape[1] != in_channels:
             if not (w.shape[1] == 3 and in_channels == 4):
