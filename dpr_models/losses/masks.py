@@ -36,12 +36,15 @@ def image_mask(coords1: torch.Tensor, coords2: torch.Tensor, f: int, t: float) -
 
 
 def normalise_depth(depth1: torch.Tensor, depth2: torch.Tensor, valid1: torch.Tensor, valid2: torch.Tensor,
-                    mode: Literal["max", "minmax"] = "minmax", max_depth: float = 10.0) -> tuple[torch.Tensor, torch.Tensor]:
+                    mode: Literal["max", "minmax"] = "minmax", max_depth: float = 10.0,
+                    min_span: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, 1, F, F) metres of both views -> (B, N) each, in [0, 1].
 
     "minmax" (default): per frame, over the valid cells of both views together (both views share one scale), so
-    T' is a share of the frame's depth range. "max": divide by a fixed `max_depth` (10 m: the range of
-    ScanNet's sensor), so T' is in metres / 10."""
+    T' is a share of the frame's depth range, but over at least `min_span` metres (default 1 m): on a flat wall
+    or table top the cells' depths differ by sensor noise, which a bare min-max would stretch to [0, 1] and
+    prune positives at random. "max": divide by a fixed `max_depth` (10 m: the range of ScanNet's sensor), so T'
+    is in metres / 10."""
     d1, d2 = depth1.flatten(1), depth2.flatten(1)
     if mode == "max":
         return (d1 / max_depth).clamp(0, 1), (d2 / max_depth).clamp(0, 1)
@@ -50,7 +53,7 @@ def normalise_depth(depth1: torch.Tensor, depth2: torch.Tensor, valid1: torch.Te
     lo = torch.where(vb, both, torch.full_like(both, float("inf"))).amin(1, keepdim=True)
     hi = torch.where(vb, both, torch.full_like(both, float("-inf"))).amax(1, keepdim=True)
     lo = torch.where(torch.isfinite(lo), lo, torch.zeros_like(lo))
-    span = (hi - lo).clamp_min(1e-6)
+    span = (hi - lo).clamp_min(max(min_span, 1e-6))
     return ((d1 - lo) / span).clamp(0, 1), ((d2 - lo) / span).clamp(0, 1)
 
 

@@ -34,7 +34,8 @@ class PretrainConfig:
     tau: float = 0.06
     """Temperature of the pixel loss."""
     alpha: float = 1.0
-    """Weight of the instance loss."""
+    """Weight of the instance loss: loss = L_pix + alpha * L_ins, with L_pix the sum of both directions (as in the
+    paper), each averaged over the (T, T') settings."""
     thresholds: Literal["tied", "grid"] = "tied"
     """(T, T') settings averaged: tied = (0.3, 0.3), (0.5, 0.5), (0.7, 0.7); grid = all 9 pairs."""
     depth_norm: Literal["max", "minmax"] = "minmax"
@@ -43,6 +44,9 @@ class PretrainConfig:
     indoors). metrics.csv's depth_pruned_fraction shows how many image positives the depth mask removes."""
     max_depth: float = 10.0
     """Metres that normalise to 1 with --depth-norm max."""
+    min_depth_span: float = 1.0
+    """With --depth-norm minmax, the depth range is taken as at least this many metres, so sensor noise on a flat
+    wall or table top is not stretched to the whole range (and T' does not prune positives at random)."""
     low_resolution: int = 112
     """Crop size for the first part of training."""
     high_resolution: int = 224
@@ -80,7 +84,8 @@ class PretrainConfig:
         for name in ("epochs", "batch_size", "low_resolution", "high_resolution", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{flag(name)} must be >= 1, got {getattr(self, name)}")
-        for name in ("max_steps", "num_workers", "keep_checkpoints", "weight_decay", "alpha", "final_lr"):
+        for name in ("max_steps", "num_workers", "keep_checkpoints", "weight_decay", "alpha", "final_lr",
+                     "min_depth_span"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{flag(name)} must be >= 0, got {getattr(self, name)}")
         for name in ("lr", "tau", "max_depth"):

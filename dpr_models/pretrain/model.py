@@ -96,6 +96,7 @@ def _losses(out: dict, batch: dict, cfg: PretrainConfig, world_size: int) -> dic
     pix, frac, pruned = dpr_pixel_loss(out["x1"].float(), out["x2"].float(), out["k1"].float(), out["k2"].float(),
                                batch["coords1"], batch["coords2"], *depth,
                                thresholds=TIED if cfg.thresholds == "tied" else GRID, tau=cfg.tau,
-                               depth_norm=cfg.depth_norm, max_depth=cfg.max_depth, world_size=world_size)
+                               depth_norm=cfg.depth_norm, max_depth=cfg.max_depth,
+                               min_span=cfg.min_depth_span, world_size=world_size)
     res.update(loss_pix=pix, positive_fraction=frac, depth_pruned_fraction=pruned, loss=pix + cfg.alpha * ins)
     return res
