@@ -34,6 +34,36 @@ def resume_mismatch(saved: dict, now: dict, resumable: tuple[str, ...] = (), pat
             if k not in (*resumable, "out") and k in saved and norm(k, saved[k]) != norm(k, now[k])]
 
 
+def optimizer_tensors(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
+    """An optimizer's state tensors as `<parameter index>.<name>` (what optimizer.safetensors holds)."""
+    params = [p for g in opt.param_groups for p in g["params"]]
+    return {f"{i}.{k}": v.detach().contiguous().cpu() for i, p in enumerate(params)
+            for k, v in opt.state.get(p, {}).items() if isinstance(v, torch.Tensor)}
+
+
+def load_optimizer_tensors(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]) -> None:
+    """The inverse of optimizer_tensors: state on each parameter's device, Adam's `step` a float CPU tensor (as
+    torch keeps it unless capturable)."""
+    params = [p for g in opt.param_groups for p in g["params"]]
+    for key, v in tensors.items():
+        i, name = key.split(".", 1)
+        p = params[int(i)]
+        opt.state[p][name] = v.float().cpu() if name == "step" else v.to(p.device)
+
+
+def resolve_run_checkpoint(path: Path, which: str, weights: str, kind: str) -> Path:
+    """A checkpoint folder (holding `weights`), or RUN/checkpoints/<which> (best falls back to last); ValueError
+    naming what was expected otherwise."""
+    path = Path(path)
+    if (path / weights).is_file():
+        return path
+    for name in ((which, "last") if which == "best" else (which,)):
+        if (path / "checkpoints" / name / weights).is_file():
+            return (path / "checkpoints" / name).resolve()
+    raise ValueError(f"{path}: no {kind} checkpoint (expected {path / 'checkpoints' / which / weights} or a "
+                     "checkpoint folder)")
+
+
 def _contiguous(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v.detach().contiguous().cpu() for k, v in d.items()}
 
@@ -63,10 +93,7 @@ def save_checkpoint(directory: Path, model: torch.nn.Module, encoder: torch.nn.M
     save_file(_contiguous(model.state_dict()), str(tmp / "model.safetensors"))
     enc = encoder.torchvision_state_dict() if hasattr(encoder, "torchvision_state_dict") else encoder.state_dict()
     save_file(_contiguous(enc), str(tmp / "encoder.safetensors"))  # torchvision's key layout (encoders.py)
-    params = [p for g in optimizer.param_groups for p in g["params"]]
-    opt = {f"{i}.{k}": v for i, p in enumerate(params) for k, v in optimizer.state.get(p, {}).items()
-           if isinstance(v, torch.Tensor)}
-    save_file(_contiguous(opt), str(tmp / "optimizer.safetensors"))
+    save_file(optimizer_tensors(optimizer), str(tmp / "optimizer.safetensors"))
     rng = {"cpu": torch.get_rng_state()}
     if torch.cuda.is_available():
         rng.update({f"cuda{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
@@ -100,11 +127,7 @@ def load_checkpoint(directory: Path, model: torch.nn.Module, optimizer: torch.op
     directory = Path(directory).resolve()
     model.load_state_dict(load_file(str(directory / "model.safetensors")))
     if optimizer is not None:
-        opt = load_file(str(directory / "optimizer.safetensors"))
-        params = [p for g in optimizer.param_groups for p in g["params"]]
-        for key, v in opt.items():
-            i, name = key.split(".", 1)
-            optimizer.state[params[int(i)]][name] = v.to(params[int(i)].device)
+        load_optimizer_tensors(optimizer, load_file(str(directory / "optimizer.safetensors")))
     rng = load_file(str(directory / "rng.safetensors"))
     torch.set_rng_state(rng["cpu"])
     if torch.cuda.is_available() and "cuda0" in rng:

@@ -31,6 +31,7 @@ from tqdm import tqdm
 from dpr_data.loaders import OnlineObservations, check_action_size
 from dpr_data.workers import worker_pool
 
+from ..checkpoint import resolve_run_checkpoint
 from ..devices import resolve_device, to_device
 from ..policy.config import PolicyConfig
 from ..policy.policy import BCPolicy
@@ -56,12 +57,7 @@ def load_policy(checkpoint: str | os.PathLike, device: str | torch.device = "cpu
 
 def resolve_checkpoint(run: Path, which: str = "best") -> Path:
     """A checkpoint folder, or RUN/checkpoints/<which> (best falls back to last)."""
-    if (run / "model.safetensors").is_file():
-        return run
-    for name in ((which, "last") if which == "best" else (which,)):
-        if (run / "checkpoints" / name).exists():
-            return (run / "checkpoints" / name).resolve()
-    raise ValueError(f"{run}: no bc checkpoint (expected {run / 'checkpoints' / which} or a checkpoint folder)")
+    return resolve_run_checkpoint(run, which, "model.safetensors", "bc")
 
 
 def _video_frame(views: list[np.ndarray]) -> np.ndarray:

@@ -17,6 +17,7 @@ from safetensors.torch import load_file
 
 from dpr_data.loaders import DataError
 
+from ..checkpoint import resolve_run_checkpoint
 from .envs import make_envs, state_obs
 from .evaluate import eval_seeds, run_eval
 from .networks import GaussianPolicy
@@ -31,13 +32,7 @@ def family(algo: str) -> str:
 
 def resolve(path: Path, which: str = "best") -> Path:
     """A checkpoint folder (policy.safetensors + config.json), or RUN/checkpoints/<which> (best falls back to last)."""
-    path = Path(path)
-    if (path / "policy.safetensors").is_file():
-        return path
-    for name in ((which, "last") if which == "best" else (which,)):
-        if (path / "checkpoints" / name / "policy.safetensors").is_file():
-            return (path / "checkpoints" / name).resolve()
-    raise ValueError(f"{path}: no dapg checkpoint (expected {path / 'checkpoints' / which / 'policy.safetensors'})")
+    return resolve_run_checkpoint(path, which, "policy.safetensors", "dapg")
 
 
 def load_state_policy(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[GaussianPolicy, dict]:
@@ -97,13 +92,15 @@ def evaluate_run(cmd) -> tuple[dict, Path]:
     device = resolve_device(cmd.device) if opts.sim_backend == "physx_cuda" else torch.device("cpu")
     n = opts.workers if opts.sim_backend == "physx_cpu" else opts.episodes
     envs = make_envs(cfg["task"], cfg["control_mode"], horizon, n, opts.sim_backend, device)
+    threads = torch.get_num_threads()
     try:
         if envs.act_dim != int(cfg["act_dim"]):
             raise DataError(f"{ckpt}: the policy outputs {cfg['act_dim']}-D actions, but {cfg['task']} in "
                             f"{cfg['control_mode']} takes {envs.act_dim}-D actions")
-        torch.set_num_threads(1)
+        torch.set_num_threads(1)  # as in training's evaluations: the same floats, so the same episodes
         res = run_eval(policy.to(device), envs, seeds, device, horizon, cmd.progress, desc=f"eval {cfg['task']}")
     finally:
+        torch.set_num_threads(threads)  # a caller in the same process keeps its own
         envs.close()
     res.update(task=cfg["task"], checkpoint=str(ckpt), iteration=cfg.get("iteration"), algo=cfg["algo"],
                eval_seed=opts.eval_seed, sim_backend=opts.sim_backend, workers=opts.workers)

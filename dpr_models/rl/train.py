@@ -29,7 +29,15 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from ..checkpoint import keep_dataset_metadata, link, prune_checkpoints, resume_mismatch, write_json_atomic
+from ..checkpoint import (
+    keep_dataset_metadata,
+    link,
+    load_optimizer_tensors,
+    optimizer_tensors,
+    prune_checkpoints,
+    resume_mismatch,
+    write_json_atomic,
+)
 from ..devices import resolve_device
 from . import ppo
 from .config import RESUMABLE, RLConfig
@@ -44,23 +52,6 @@ KIND = "dpr-rl-expert"  # config.json's kind: what eval, collect-demos and --res
 METRICS = ("iteration", "env_steps", "seconds", "episodes", "return", "train_success", "success_rate", "demo_weight",
            "bc_loss", "pg_loss", "value_loss", "demo_loss", "entropy", "approx_kl", "critic_loss", "actor_loss", "alpha",
            "env_steps_per_s")
-
-
-def _opt_tensors(opt: torch.optim.Optimizer) -> dict[str, torch.Tensor]:
-    params = [p for g in opt.param_groups for p in g["params"]]
-    return {f"{i}.{k}": v.detach().contiguous().cpu() for i, p in enumerate(params)
-            for k, v in opt.state.get(p, {}).items() if isinstance(v, torch.Tensor)}
-
-
-def _load_opt(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor]) -> None:
-    params = [p for g in opt.param_groups for p in g["params"]]
-    for key, v in tensors.items():
-        i, name = key.split(".", 1)
-        p = params[int(i)]
-        opt.state[p][name] = v.to(p.device) if name != "step" else v
-    for p in params:  # Adam's `step` must be a tensor for every parameter with state
-        if p in opt.state and "step" in opt.state[p]:
-            opt.state[p]["step"] = opt.state[p]["step"].float().cpu()
 
 
 def _cpu(sd: dict) -> dict:
@@ -92,14 +83,14 @@ class Learner:
         if self.sac is not None:
             t["log_alpha"] = self.sac.log_alpha.detach().cpu().reshape(1)
         for n, o in self.optimizers().items():
-            t.update({f"optim.{n}.{k}": v for k, v in _opt_tensors(o).items()})
+            t.update({f"optim.{n}.{k}": v for k, v in optimizer_tensors(o).items()})
         return t
 
     def load_training(self, t: dict[str, torch.Tensor], updates: int) -> None:
         for n, m in self.modules().items():
             m.load_state_dict({k[len(n) + 1:]: v for k, v in t.items() if k.startswith(f"{n}.")})
         for n, o in self.optimizers().items():
-            _load_opt(o, {k[len(f"optim.{n}."):]: v for k, v in t.items() if k.startswith(f"optim.{n}.")})
+            load_optimizer_tensors(o, {k[len(f"optim.{n}."):]: v for k, v in t.items() if k.startswith(f"optim.{n}.")})
         if self.sac is not None:
             with torch.no_grad():
                 self.sac.log_alpha.copy_(t["log_alpha"].reshape(()))
