@@ -31,7 +31,8 @@ def check_kind(manifest, kind: str | None, root) -> None:
 def location(path: str | os.PathLike) -> str:
     """A folder or fsspec URL in one canonical form, to tell whether two spellings name the same place: a local
     path made absolute and resolved (symlinks, `..`, the working directory), `file://` URLs as local paths, other
-    URLs with the scheme lower-cased and repeated or trailing slashes removed."""
+    URLs with the scheme lower-cased and a trailing slash removed (inside an object store's key every character
+    counts)."""
     s = os.fspath(path)
     if "://" in s:
         from fsspec.core import split_protocol
@@ -39,8 +40,7 @@ def location(path: str | os.PathLike) -> str:
         protocol, rest = split_protocol(s)
         protocol = (protocol or "").lower()
         if protocol not in ("file", "local"):
-            parts = [p for p in rest.split("/") if p not in ("", ".")]
-            return f"{protocol}://" + "/".join(parts)
+            return f"{protocol}://" + rest.rstrip("/")  # "a//b" and "a/b" are different object-store keys
         s = rest
     return str(Path(s).expanduser().resolve())
 

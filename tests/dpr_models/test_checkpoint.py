@@ -63,7 +63,8 @@ def test_location_names_one_place_one_way(tmp_path, monkeypatch):
     same = [tmp_path / "data", "data", "./data/", "alias", f"{tmp_path}/x/../data", f"file://{tmp_path}/data"]
     assert {location(p) for p in same} == {str((tmp_path / "data").resolve())}
     assert location("data") != location("other")
-    assert location("s3://bucket//shards/") == location("S3://bucket/shards") == "s3://bucket/shards"
+    assert location("s3://bucket/shards/") == location("S3://bucket/shards") == "s3://bucket/shards"
+    assert location("s3://bucket//shards") != location("s3://bucket/shards")  # distinct keys in an object store
     assert location("s3://bucket/shards") != location("gs://bucket/shards") != location("s3://bucket/other")
 
 
