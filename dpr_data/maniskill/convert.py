@@ -25,7 +25,7 @@ from tyro.conf import Positional
 from ..errors import ConfigError, SourceError
 from ..shards.manifest import Manifest, write_manifest
 from ..shards.output_dir import begin_output, commit_output
-from .crosscheck import check_file
+from .crosscheck import check_file, episode_seed
 from .observations import camera_images, proprio_groups, task_goal
 from .output import KIND, STAGING, StagedTrajectory, clear_task_output, load_staged, stage_trajectory, write_task_output
 from .trajectory import Trajectory, check_finite_actions
@@ -144,11 +144,6 @@ def _episodes(path: Path) -> tuple[dict, list[dict]]:
     return meta["env_info"], meta["episodes"]
 
 
-def _seed(ep: dict) -> int | None:
-    s = ep.get("episode_seed", (ep.get("reset_kwargs") or {}).get("seed"))
-    return None if s is None else int(np.asarray(s).reshape(-1)[0])
-
-
 def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
     path = Path(cfg.file)
     if not path.is_file():
@@ -198,7 +193,7 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
                 if st is None:
                     g = h5[f"traj_{tid}"]
                     if observed:
-                        traj = read_observed(g, task, _seed(ep), cfg.depth, where)
+                        traj = read_observed(g, task, episode_seed(ep), cfg.depth, where)
                     else:
                         if envs is None:
                             from .rollout import RenderEnvs
@@ -207,7 +202,7 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
                                                      cfg.max_episode_steps)
                             action_space = envs.record.action_space
                         actions = np.asarray(_need(g, "actions", where)[()], np.float32)
-                        traj = envs.render_joint_actions(actions, _seed(ep), source=where)
+                        traj = envs.render_joint_actions(actions, episode_seed(ep), source=where)
                     st = stage_trajectory(traj, tid, staging, f"traj-{tid:06d}", action_space)
                 staged.append(st)
         finally:
@@ -241,7 +236,7 @@ def _preflight(h5: h5py.File, episodes: list[dict], observed: bool, task: str, d
         where = f"{path}:traj_{ep['episode_id']}"
         g = h5[f"traj_{ep['episode_id']}"]
         if observed:
-            read_observed(g, task, _seed(ep), depth, where)
+            read_observed(g, task, episode_seed(ep), depth, where)
         else:
             check_finite_actions(np.asarray(_need(g, "actions", where)[()], np.float32), where)
 

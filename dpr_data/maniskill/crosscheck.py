@@ -40,6 +40,12 @@ class SimLayout:
     articulations: set[str]
 
 
+def episode_seed(ep: dict) -> int | None:
+    """An episode's reset seed as ManiSkill's json records it (episode_seed, or reset_kwargs.seed), or None."""
+    s = ep.get("episode_seed", (ep.get("reset_kwargs") or {}).get("seed"))
+    return None if s is None else int(np.asarray(s).reshape(-1)[0])
+
+
 def _width(shape: tuple) -> int:
     """Values per step of an array with time (or the batch) first."""
     return int(np.prod(shape[1:])) if len(shape) else 1
@@ -146,8 +152,7 @@ def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, 
         return
     (dim,) = dims
     task, robot = env_info.get("env_id"), kwargs.get("robot_uids")
-    seed = episodes[0].get("episode_seed", (episodes[0].get("reset_kwargs") or {}).get("seed", 0))
-    seed = int(np.asarray(seed if seed is not None else 0).reshape(-1)[0])
+    seed = episode_seed(episodes[0]) or 0
     layout = sim_layout(task, control_mode, robot if isinstance(robot, str) else None, seed) if simulator else None
     who = f"{task}'s {robot or 'default robot'}"
     if layout is None:
