@@ -37,14 +37,20 @@ def worker_pool(workers: int, initializer: Callable | None = None, initargs: tup
     pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start,
                                initargs=(initializer, initargs))
     main = threading.current_thread() is threading.main_thread()  # only the main thread may set handlers
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
-    try:  # every worker starts now, with SIGINT ignored (inherited); spawn contexts would start them one by one later
-        launch = getattr(pool, "_launch_processes", None)
-        launch() if launch is not None else pool.submit(_noop)
-    finally:
-        if main:
-            signal.signal(signal.SIGINT, previous)
     try:
+        if main:
+            # SIGINT blocked first, then ignored: the workers inherit the ignored disposition, and a Ctrl-C in this
+            # window stays pending (Linux never discards a blocked signal) instead of being lost, so it is raised
+            # here, as KeyboardInterrupt, once the handler is back and the signal unblocked
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+            previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:  # every worker starts now (spawn contexts would start them one by one later)
+            launch = getattr(pool, "_launch_processes", None)
+            launch() if launch is not None else pool.submit(_noop)
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, previous)
+                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
         yield pool
     except BaseException:
         terminate(pool)
