@@ -1,6 +1,6 @@
 """The `dpr-train` command: one subcommand per config dataclass; one-line errors.
 
-    dpr-train pretrain --data OUT --out RUN [--method dpr|pixpro|instance]   ResNet18 pretraining on ScanNet shards
+    dpr-train pretrain --data OUT --out RUN [--method dpr|moco|pixpro|...]   ResNet18 pretraining on ScanNet shards
     dpr-train bc --demos OUT/<task> --encoder RUN|FILE|scratch --out RUN    BC finetuning with online evaluation
     dpr-train eval --policy RUN [--episodes 50 --workers 2]                 success rates in ManiSkill (bc or dapg runs)
     dpr-train dapg --task T --demos OUT/<task> --out RUN [--algo dapg|rlpd]  a state expert for collect-demos

@@ -1,7 +1,8 @@
-"""Benchmark of pretraining throughput: dpr against instance in the same run (the cost of the pixel branch).
+"""Benchmark of pretraining throughput: every method against instance in the same run (the cost of each branch).
 
     python pipelines/bench_pretrain.py [--steps 12] [--batch-size 32] [--resolution 112] [--device auto]
                                        [--augment loader|device|device-decode] [--workers 2] [--frames 200]
+                                       [--methods instance moco pixcontrast pixpro dpr]
 
 Source: build-scannet shards of a make-sample source. Each method trains --steps steps at a fixed
 resolution (the first two are warm-up and not counted); samples/s is the median over the rest.
@@ -27,6 +28,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2, help="DataLoader workers")
     ap.add_argument("--frames", type=int, default=200, help="frames in the sample source")
     ap.add_argument("--work", type=Path, default=Path("bench_out/pretrain"))
+    ap.add_argument("--methods", nargs="+", default=["instance", "moco", "pixcontrast", "pixpro", "dpr"],
+                    help="the first is the baseline of the ratios")
     a = ap.parse_args()
     import torch
 
@@ -44,7 +47,7 @@ def main() -> None:
         build_scannet(BuildScanNetConfig(source=source, out=shards, frame_skip=1, max_invalid_depth=1.0,
                                          progress=False))
     rows = []
-    for method in ("instance", "pixpro", "dpr"):
+    for method in a.methods:
         run = a.work / f"run-{method}"
         shutil.rmtree(run, ignore_errors=True)
         train(PretrainConfig(data=shards, out=run, method=method, batch_size=a.batch_size, epochs=100,
@@ -56,9 +59,9 @@ def main() -> None:
     device = a.device if a.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     print(f"pretraining at {a.resolution} px, batch {a.batch_size}, on {device} ({torch.get_num_threads()} threads), "
           f"augment={a.augment}, {a.workers} workers")
-    print(f"{'method':<10}{'samples/s':>11}{'vs instance':>13}")
+    print(f"{'method':<12}{'samples/s':>11}{'vs ' + rows[0][0]:>15}")
     for m, s in rows:
-        print(f"{m:<10}{s:>11.1f}{s / rows[0][1]:>12.2f}x")
+        print(f"{m:<12}{s:>11.1f}{s / rows[0][1]:>14.2f}x")
 
 
 if __name__ == "__main__":

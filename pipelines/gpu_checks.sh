@@ -4,7 +4,7 @@
 #     bash pipelines/gpu_checks.sh        (results in $OUT, or ./gpu_out when OUT is unset)
 # 1. bench_loaders --device cuda: the device halves (PhotometricAugment, DeviceViews with nvjpeg) on the GPU
 #    against the CPU loader, 224 and 112 px;
-# 2. bench_pretrain on cuda (bf16): instance / pixpro / dpr samples/s at 112 and 224, with augment=device-decode;
+# 2. bench_pretrain on cuda (bf16): instance / moco / pixcontrast / pixpro / dpr samples/s at 112 and 224, with augment=device-decode;
 # 3. a short dpr pretraining run on cuda through dpr-train's code path, resumed once (bf16, checkpoints);
 # 4. issue 11: 100 motion-planned PickCube-v1 demos, then `dpr-train dapg` on physx_cuda with 1024 GPU envs
 #    (target: >= 90% success on held-out seeds within 10 minutes), then its eval on GPU envs.

@@ -16,8 +16,10 @@ interrupted ones resumed):
      over seeds, the paper's number beside ours), OUT/plots/<task>.png (success rate against epoch)
 
 Methods: scratch; supervised (a local ImageNet resnet18 file, --supervised-weights; skipped without it);
-instance (BYOL-style, our stand-in for the MoCo row), pixpro, dpr (pretrained here on the ScanNet shards);
-rgbd (RGBD fusion: a 4-channel encoder on RGB + depth, initialised like supervised when weights are given).
+moco (MoCo v2), pixpro (PixPro), dpr (each pretrained here on the ScanNet shards); rgbd (RGBD fusion: a
+4-channel encoder on RGB + depth, initialised like supervised when weights are given). --methods may add
+instance (the BYOL-form instance loss alone) and pixcontrast (DPR's loss without the depth mask), ablations
+outside the paper's table.
 Pri3D is listed with the paper's number only (not reimplemented yet). The paper's numbers (Tables I and III)
 are printed beside ours (PAPER_TABLE_I, PAPER_TABLE_III).
 """
@@ -40,14 +42,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from shipped_experts import expert_for  # noqa: E402
 
 log = logging.getLogger("paper_table")
-METHODS = ("scratch", "supervised", "instance", "pixpro", "dpr", "rgbd")
-PRETRAINED = ("instance", "pixpro", "dpr")
-LABELS = {"scratch": "Scratch", "supervised": "ImageNet supervised", "instance": "Instance (BYOL; MoCo row)",
-          "pixpro": "PixPro", "dpr": "DPR (ours)", "rgbd": "RGBD fusion", "pri3d": "Pri3D"}
+METHODS = ("scratch", "supervised", "moco", "pixpro", "dpr", "rgbd")  # the paper's Table I rows we train
+ABLATIONS = ("instance", "pixcontrast")
+PRETRAINED = ("moco", "pixpro", "dpr", *ABLATIONS)
+LABELS = {"scratch": "Scratch", "supervised": "ImageNet supervised", "moco": "MoCo v2", "pixpro": "PixPro",
+          "dpr": "DPR (ours)", "rgbd": "RGBD fusion", "pri3d": "Pri3D", "instance": "Instance (BYOL form)",
+          "pixcontrast": "PixContrast (DPR without depth)"}
 # The paper's Table I (arXiv 2401.09038): success rates (%) with proprioception injected, keyed [method][task] by the
 # paper's task names (its ManiSkill 2 tasks; ours are their ManiSkill 3 -v1 versions where they exist). The paper's
-# MoCo, PixPro and supervised encoders were pretrained on ImageNet, Pri3D and DPR on ScanNet; our `instance` row
-# (BYOL-form instance loss on ScanNet) is printed beside the paper's MoCo row until MoCo itself is built.
+# MoCo, PixPro and supervised encoders were pretrained on ImageNet, Pri3D and DPR on ScanNet (ours: all on ScanNet).
 PAPER_TASKS = ("PickCube", "StackCube", "PickSingleYCB", "Fill", "Hang", "Excavate")
 PAPER_TABLE_I: dict[str, dict[str, float]] = {
     method: dict(zip(PAPER_TASKS, values)) for method, values in {
@@ -59,14 +62,12 @@ PAPER_TABLE_I: dict[str, dict[str, float]] = {
         "pri3d": (10.7, 90, 19.4, 57.4, 88.4, 17),
         "dpr": (94.4, 92.6, 43.8, 73.2, 88.8, 21.3),
     }.items()}
-PAPER_TABLE_I["instance"] = PAPER_TABLE_I["moco"]
 # Table III (proprioception injection), by proprio mode. Its caption says "average over six tasks", but its values
 # equal Table I's Fill column (with state), so they are shown for Fill only.
 PAPER_TABLE_III: dict[str, dict[str, dict[str, float]]] = {
     "none": {"moco": {"Fill": 46.9}, "pri3d": {"Fill": 57.4}, "dpr": {"Fill": 64.0}},
     "inject": {"moco": {"Fill": 50.7}, "pri3d": {"Fill": 61.3}, "dpr": {"Fill": 73.2}},
 }
-PAPER_TABLE_III["none"]["instance"] = PAPER_TABLE_III["none"]["moco"]
 PAPER_DEMOS = {"PickCube": 1000, "StackCube": 1000, "PickSingleYCB": 6500, "Fill": 190, "Hang": 190, "Excavate": 190}
 
 
@@ -90,19 +91,20 @@ class Preset:
     pretrain: tuple[str, ...]   # extra dpr-train pretrain flags
     bc: tuple[str, ...]         # extra dpr-train bc flags
     sample_frames: int = 60     # frames per scene of the built-in ScanNet sample
+    moco_queue: int = 65536     # moco's --queue-size (a CPU preset's few batches fill a small one)
 
 
 PRESETS = {
     "demo": Preset(tasks=("PickCube-v1",), methods=("scratch", "dpr"), proprio=("inject",), seeds=(0,), trajectories=4,
                    image_size=64,
                    pretrain=("--epochs", "3", "--max-steps", "3", "--batch-size", "8", "--low-resolution", "64",
-                             "--num-workers", "0", "--no-bf16"),
+                             "--num-workers", "0", "--no-bf16"), moco_queue=64,
                    bc=("--epochs", "4", "--eval-every", "2", "--batch-size", "32", "--num-workers", "0", "--episodes",
                        "3", "--max-episode-steps", "100", "--save-videos", "1", "--video-format", "gif")),
     "tiny": Preset(tasks=("PickCube-v1",), methods=METHODS, proprio=("inject", "none"), seeds=(0,), trajectories=6,
                    image_size=64,
                    pretrain=("--epochs", "1", "--max-steps", "6", "--batch-size", "8", "--low-resolution", "64",
-                             "--num-workers", "0", "--no-bf16"),
+                             "--num-workers", "0", "--no-bf16"), moco_queue=64,
                    bc=("--epochs", "4", "--eval-every", "2", "--batch-size", "32", "--num-workers", "0", "--episodes",
                        "4", "--max-episode-steps", "100", "--workers", "2")),
     "paper": Preset(tasks=("PickCube-v1", "StackCube-v1", "PickSingleYCB-v1"), methods=METHODS,
@@ -122,7 +124,8 @@ class GridConfig:
     tasks: tuple[str, ...] = ()
     """ManiSkill tasks (empty: the preset's)."""
     methods: tuple[str, ...] = ()
-    """Subset of scratch, supervised, instance, pixpro, dpr, rgbd (empty: the preset's)."""
+    """Subset of scratch, supervised, moco, pixpro, dpr, rgbd, or the ablations instance, pixcontrast (empty: the
+    preset's)."""
     seeds: tuple[int, ...] = ()
     """BC seeds (empty: the preset's)."""
     scannet: Path | None = None
@@ -201,8 +204,9 @@ def pretrain_stage(cfg: GridConfig, p: Preset, scannet: Path, methods: tuple[str
     runs = {}
     for method in (m for m in PRETRAINED if m in methods):
         run = runs[method] = cfg.out / "pretrain" / method
+        queue = ["--queue-size", str(p.moco_queue)] if method == "moco" else []
         _run("dpr-train", run, ["pretrain", "--data", str(scannet), "--out", str(run), "--method", method, *p.pretrain,
-                                *shlex.split(cfg.pretrain_args)], {"method": method})
+                                *queue, *shlex.split(cfg.pretrain_args)], {"method": method})
     return runs
 
 
@@ -267,7 +271,7 @@ def write_results(cfg: GridConfig, rows: list[dict]) -> None:
     tasks = sorted({r["task"] for r in rows})
     lines = ["| Method | Proprio | " + " | ".join(f"{t} (ours) | {t} (paper)" for t in tasks) + " |",
              "|---|---|" + "---|---|" * len(tasks)]
-    for method in (*METHODS, "pri3d"):
+    for method in (*METHODS, *ABLATIONS, "pri3d"):
         for proprio in ("inject", "concat", "none"):
             mine = [r for r in rows if r["method"] == method and r["proprio"] == proprio]
             if not mine and not (method == "pri3d" and proprio == "inject"):
@@ -284,8 +288,8 @@ def write_results(cfg: GridConfig, rows: list[dict]) -> None:
                   "episodes per run, on reset seeds disjoint from the demos' (the best of a run is chosen on the same "
                   "episodes it is reported on, as the paper's protocol of keeping the best checkpoint does: an "
                   f"optimistic estimate). Preset: {cfg.preset}. Paper columns: Table I of arXiv 2401.09038 (ManiSkill 2 "
-                  "tasks; MoCo, PixPro and supervised pretrained on ImageNet, Pri3D and DPR on ScanNet; our instance "
-                  "row stands beside its MoCo row) and, without proprioception, its Table III (Fill only); '-': "
+                  "tasks; MoCo, PixPro and supervised pretrained on ImageNet, Pri3D and DPR on ScanNet; ours are all "
+                  "pretrained on ScanNet) and, without proprioception, its Table III (Fill only); '-': "
                   "the paper reports none."]
     (out / "table.md").write_text("\n".join(lines) + "\n")
     plot(cfg, rows, tasks)
@@ -301,7 +305,7 @@ def plot(cfg: GridConfig, rows: list[dict], tasks: list[str]) -> None:
     (cfg.out / "plots").mkdir(exist_ok=True)
     for task in tasks:
         fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-        for method in METHODS:
+        for method in (*METHODS, *ABLATIONS):
             for proprio in ("inject", "concat", "none"):
                 runs = [r for r in rows if r["task"] == task and r["method"] == method and r["proprio"] == proprio]
                 curves = [dict(r["curve"]) for r in runs if r["curve"]]
@@ -324,9 +328,10 @@ def main(cfg: GridConfig) -> int:
     logging.basicConfig(level=logging.WARNING)
     p = PRESETS[cfg.preset]
     tasks, methods, seeds = cfg.tasks or p.tasks, cfg.methods or p.methods, cfg.seeds or p.seeds
-    unknown = [m for m in methods if m not in METHODS]
+    unknown = [m for m in methods if m not in (*METHODS, *ABLATIONS)]
     if unknown:
-        print(f"paper_table: error: unknown method {unknown[0]!r} (choose from {', '.join(METHODS)})", file=sys.stderr)
+        print(f"paper_table: error: unknown method {unknown[0]!r} (choose from {', '.join((*METHODS, *ABLATIONS))})",
+              file=sys.stderr)
         return 2
     cfg.out.mkdir(parents=True, exist_ok=True)
     (cfg.out / "grid.json").write_text(json.dumps({"config": {k: str(v) if isinstance(v, Path) else v for k, v in

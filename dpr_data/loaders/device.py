@@ -24,21 +24,29 @@ from torchvision.io import ImageReadMode, decode_jpeg
 from torchvision.ops import roi_align
 
 from .augment import PhotometricAugment, imagenet_normalize, photometric
+from .cells import cell_windows
 from .decode import DecodeError
-from .pretrain import ENCODER_STRIDE
 
 log = logging.getLogger(__name__)
 
 
-def _cell_edges(start: torch.Tensor, size: torch.Tensor, f: int) -> torch.Tensor:
-    """(B,) integer box starts and sizes -> (B, f + 1) cell edges: start + floor(i * size / f)."""
-    i = torch.arange(f + 1, device=start.device)
-    return start[:, None] + torch.div(i[None] * size[:, None], f, rounding_mode="floor")
+def _window_edges(start: torch.Tensor, size: torch.Tensor, resolution: int, flip: torch.Tensor | None = None):
+    """(B,) integer crop starts and sizes -> ((B, F), (B, F)) source-pixel spans [lo, hi) of each feature cell's
+    window, in the view's cell order: cells.window_edges, batched (the same integers)."""
+    lo, hi = (torch.from_numpy(x).to(start.device)[None] for x in cell_windows(resolution))
+    n = size[:, None]
+    a = torch.floor(lo * n.double() + 0.5).long()
+    b = torch.minimum(torch.maximum(torch.floor(hi * n.double() + 0.5).long(), a + 1), n)
+    a = torch.minimum(a, b - 1)
+    if flip is not None:
+        a, b = torch.where(flip[:, None], n - b, a), torch.where(flip[:, None], n - a, b)
+    return start[:, None] + a, start[:, None] + b
 
 
-def pool_depth_boxes(depth: torch.Tensor, boxes: torch.Tensor, flip: torch.Tensor, f: int):
-    """depth (B, H, W) metres (0 = invalid), boxes (B, 4) int (x0, y0, cw, ch), flip (B,) bool ->
-    (B, 1, f, f) mean of the valid pixels of each cell of the (flipped) crop, and (B, 1, f, f) validity."""
+def pool_depth_boxes(depth: torch.Tensor, boxes: torch.Tensor, flip: torch.Tensor, resolution: int):
+    """depth (B, H, W) metres (0 = invalid), boxes (B, 4) int (x0, y0, cw, ch) of crops resized to `resolution`,
+    flip (B,) bool -> (B, 1, F, F) mean of the valid pixels of each feature cell's window, and (B, 1, F, F)
+    validity: what DepthPooler.pool gives on the CPU."""
     valid = depth > 0
     b = torch.arange(len(depth), device=depth.device)
 
@@ -46,24 +54,25 @@ def pool_depth_boxes(depth: torch.Tensor, boxes: torch.Tensor, flip: torch.Tenso
         return torch.nn.functional.pad(x.cumsum(1).cumsum(2), (1, 0, 1, 0))
 
     sums, counts = table(torch.where(valid, depth, 0).double()), table(valid.double())
-    rows = _cell_edges(boxes[:, 1], boxes[:, 3], f)  # (B, f + 1)
-    cols = _cell_edges(boxes[:, 0], boxes[:, 2], f)
-    # a flipped crop is cut into cells after the flip (as the CPU path does): mirror the edges, then the cells
-    mirrored = boxes[:, :1] + boxes[:, 2:3] - _cell_edges(torch.zeros_like(boxes[:, 0]), boxes[:, 2], f).flip(1)
-    cols = torch.where(flip[:, None], mirrored, cols)
+    r0, r1 = _window_edges(boxes[:, 1], boxes[:, 3], resolution)  # (B, F)
+    c0, c1 = _window_edges(boxes[:, 0], boxes[:, 2], resolution, flip)
 
     def cells(t: torch.Tensor) -> torch.Tensor:
-        r0, r1 = rows[:, :-1, None], rows[:, 1:, None]
-        c0, c1 = cols[:, None, :-1], cols[:, None, 1:]
-        g = lambda r, c: t[b[:, None, None], r, c]  # noqa: E731
-        return g(r1, c1) - g(r0, c1) - g(r1, c0) + g(r0, c0)  # (B, f, f)
+        g = lambda r, c: t[b[:, None, None], r[:, :, None], c[:, None, :]]  # noqa: E731
+        return g(r1, c1) - g(r0, c1) - g(r1, c0) + g(r0, c0)  # (B, F, F)
 
     s, n = cells(sums), cells(counts)
     ok = n > 0
     pooled = torch.where(ok, s / n.clamp_min(1), torch.zeros_like(s)).float()
-    pooled = torch.where(flip[:, None, None], pooled.flip(-1), pooled)
-    ok = torch.where(flip[:, None, None], ok.flip(-1), ok)
     return pooled[:, None], ok[:, None]
+
+
+def depth_ranges(depth: torch.Tensor) -> torch.Tensor:
+    """(B, H, W) metres, 0 = invalid -> (B, 2) least and greatest valid depth of each frame ((0, 0) if none)."""
+    valid = depth > 0
+    lo = torch.where(valid, depth, torch.full_like(depth, float("inf"))).flatten(1).amin(1)
+    hi = depth.flatten(1).amax(1)
+    return torch.stack([torch.where(torch.isfinite(lo), lo, torch.zeros_like(lo)), hi], 1).float()
 
 
 def crop_views(frames: torch.Tensor, boxes: torch.Tensor, flip: torch.Tensor, resolution: int) -> torch.Tensor:
@@ -112,12 +121,12 @@ class DeviceViews(torch.nn.Module):
         depth_raw = depth_raw.to(device)
         frames = torch.stack(frames)
         depth = depth_raw.float() * batch.pop("depth_unit").to(device).view(-1, 1, 1)
-        f = -(-self.resolution // ENCODER_STRIDE)
+        batch["depth_range"] = depth_ranges(depth)
         for i in (1, 2):
             boxes, flip = batch.pop(f"box{i}").to(device), batch.pop(f"flip{i}").to(device)
             views = crop_views(frames, boxes, flip, self.resolution)
             batch[f"view{i}"] = photometric(views, batch.pop(f"aug{i}").to(device))
-            batch[f"depth{i}"], batch[f"depth_valid{i}"] = pool_depth_boxes(depth, boxes, flip, f)
+            batch[f"depth{i}"], batch[f"depth_valid{i}"] = pool_depth_boxes(depth, boxes, flip, self.resolution)
             batch[f"coords{i}"] = batch[f"coords{i}"].to(device)
         return batch
 

@@ -7,6 +7,9 @@ Per batch (B samples, resolution R, feature map F = ceil(R / 32) for ResNet18: 4
   depth1, depth2            (B, 1, F, F) float32 metres: each cell the mean of the VALID pixels it covers,
                             same crop and flip as its view; 0 where a cell has none
   depth_valid1, depth_valid2  (B, 1, F, F) bool
+  depth_range               (B, 2) float32 metres: the least and greatest valid depth of the whole frame
+Cells: cell (i, j) of a view is where the encoder's cell is (cells.py: centred on view pixel 32 i, not at
+(i + 0.5) R / F), and its depth is pooled over the 32-pixel window around that centre.
 Augmentations (BYOL / PixPro recipe): random resized crop (scale configurable), horizontal flip p=0.5,
 colour jitter (0.4, 0.4, 0.2, 0.1) p=0.8 in a fixed order, grayscale p=0.2, Gaussian blur (view 1 p=1.0,
 view 2 p=0.1, sigma in [0.1, 2]), solarize (view 2 p=0.2). RGB and depth share the pixel grid (build-scannet
@@ -25,12 +28,12 @@ import cv2
 import numpy as np
 import torch
 
+from .cells import feature_cells, window_edges
 from .decode import DecodeError, decode_member
 from .stream import ShardLoader
 
 MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 STD = np.array([0.229, 0.224, 0.225], np.float32)
-ENCODER_STRIDE = 32
 AUG_FIELDS = ("jitter", "brightness", "contrast", "saturation", "hue", "gray", "blur", "sigma", "solarize")
 
 
@@ -72,39 +75,38 @@ def crop_box(h: int, w: int, rng: np.random.Generator, scale=(0.08, 1.0), ratio=
 
 class DepthPooler:
     """Summed-area tables of one depth frame ((H, W) uint16 raw or float metres, 0 = invalid), built once and
-    shared by both views: any box, flipped or not, pools in O(f^2) (the same cells as device.pool_depth_boxes)."""
+    shared by both views: any box, flipped or not, pools in O(f^2) (the same cells as device.pool_depth_boxes).
+    It also knows the frame's valid depth range (`depth_range`, metres), which DPR's depth mask normalises by."""
 
     def __init__(self, depth: np.ndarray, unit: float = 1.0):
         self.shape, self.unit = depth.shape, unit
         self.sums = cv2.integral(depth, sdepth=cv2.CV_64F)  # (H + 1, W + 1), exact for uint16 sums
-        self.counts = cv2.integral((depth > 0).view(np.uint8))
+        valid = (depth > 0).view(np.uint8)
+        self.counts = cv2.integral(valid)
+        lo, hi, _, _ = cv2.minMaxLoc(depth, mask=valid)  # over the valid pixels; (0, 0) when there are none
+        self.depth_range = np.array([lo, hi], np.float32) * np.float32(unit)
 
-    def pool(self, box: tuple[int, int, int, int], flip: bool, f: int) -> tuple[np.ndarray, np.ndarray]:
-        """(x0, y0, cw, ch) -> (f, f) mean of the valid pixels of each cell of the crop (cells cut after the
-        flip: cell i covers [floor(i*ch/f), floor((i+1)*ch/f)) of the flipped crop), in metres, and validity."""
+    def pool(self, box: tuple[int, int, int, int], flip: bool, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+        """(x0, y0, cw, ch) of a crop resized to `resolution` (and mirrored after, if `flip`) -> (F, F) mean of the
+        valid pixels of each feature cell's window (cells.window_edges: the stride-wide span around where the
+        encoder's cell is centred), in the view's cell order, in metres, and each cell's validity."""
         x0, y0, cw, ch = box
-        i = np.arange(f + 1)
-        rows, cols = y0 + (i * ch) // f, x0 + (i * cw) // f
-        if flip:
-            cols = x0 + cw - ((i * cw) // f)[::-1]
+        r0, r1 = window_edges(y0, ch, resolution)
+        c0, c1 = window_edges(x0, cw, resolution, flip)
 
         def cells(t: np.ndarray) -> np.ndarray:
-            g = t[rows][:, cols]
-            return g[1:, 1:] - g[:-1, 1:] - g[1:, :-1] + g[:-1, :-1]
+            return t[r1][:, c1] - t[r0][:, c1] - t[r1][:, c0] + t[r0][:, c0]
 
         s, n = cells(self.sums), cells(self.counts)
         ok = n > 0
-        pooled = np.where(ok, s * self.unit / np.maximum(n, 1), 0.0).astype(np.float32)
-        return (pooled[:, ::-1].copy(), ok[:, ::-1].copy()) if flip else (pooled, ok)
+        return np.where(ok, s * self.unit / np.maximum(n, 1), 0.0).astype(np.float32), ok
 
 
-def pool_depth(depth_m: np.ndarray, f: int) -> tuple[np.ndarray, np.ndarray]:
-    """(h, w) metres, 0 = invalid -> (f, f) mean of the valid pixels of each cell, and the cells' validity.
-
-    Cell i covers rows [floor(i*h/f), floor((i+1)*h/f)) (and likewise for columns); h, w >= f.
-    """
+def pool_depth(depth_m: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """(h, w) metres, 0 = invalid, seen as one view resized to `resolution` -> (F, F) mean of the valid pixels of
+    each feature cell's window (cells.window_edges), and the cells' validity."""
     h, w = depth_m.shape
-    return DepthPooler(np.ascontiguousarray(depth_m, np.float32)).pool((0, 0, w, h), False, f)
+    return DepthPooler(np.ascontiguousarray(depth_m, np.float32)).pool((0, 0, w, h), False, resolution)
 
 
 _LEVELS = np.arange(256, dtype=np.float32)
@@ -190,7 +192,7 @@ def view_geometry(h: int, w: int, a: ViewAugment, resolution: int, rng: np.rando
     """Draw one view's crop box (x0, y0, cw, ch) in pixels (at least one pixel per feature cell), its flip and
     its normalised coords (x0, y0, x1, y1; x0 and x1 swapped when flipped)."""
     x0, y0, cw, ch = crop_box(h, w, rng, scale)
-    f = -(-resolution // ENCODER_STRIDE)  # ResNet18 rounds up: 112 -> 4, 224 -> 7
+    f = feature_cells(resolution)  # ResNet18 rounds up: 112 -> 4, 224 -> 7
     cw, ch = max(cw, f), max(ch, f)
     x0, y0 = min(x0, w - cw), min(y0, h - ch)
     coords = np.array([x0 / w, y0 / h, (x0 + cw) / w, (y0 + ch) / h], np.float32)
@@ -217,7 +219,7 @@ def augment_view(rgb: np.ndarray, depth: np.ndarray | DepthPooler, a: ViewAugmen
     img8 = cv2.resize(crop, (resolution, resolution), interpolation=interp)
     if flip:
         img8 = cv2.flip(img8, 1)
-    pooled, valid = pooler.pool(box, flip, -(-resolution // ENCODER_STRIDE))
+    pooled, valid = pooler.pool(box, flip, resolution)
     out = {"coords": coords, "depth": pooled[None], "depth_valid": valid[None]}
     if on_device:
         return {"view": np.ascontiguousarray(img8.transpose(2, 0, 1)), **out, "aug": photometric_params(a, rng)}
@@ -264,7 +266,8 @@ class PretrainTransform:
         depth = DepthPooler(raw, unit)
         v1 = augment_view(rgb, depth, VIEW1, self.resolution, rng, self.scale, self.on_device, self.normalize)
         v2 = augment_view(rgb, depth, VIEW2, self.resolution, rng, self.scale, self.on_device, self.normalize)
-        return {"key": key, **{f"{k}1": v for k, v in v1.items()}, **{f"{k}2": v for k, v in v2.items()}}
+        return {"key": key, "depth_range": depth.depth_range, **{f"{k}1": v for k, v in v1.items()},
+                **{f"{k}2": v for k, v in v2.items()}}
 
 
 def collate(samples: list[dict]) -> dict:

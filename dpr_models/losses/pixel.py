@@ -58,22 +58,25 @@ GRID = tuple((t, td) for t in (0.3, 0.5, 0.7) for td in (0.3, 0.5, 0.7))
 
 def dpr_pixel_loss(x1, x2, k1, k2, coords1, coords2, depth1=None, depth2=None, valid1=None, valid2=None, *,
                    thresholds=TIED, tau: float = 0.06, depth_norm: str = "minmax", max_depth: float = 10.0,
-                   min_span: float = 1.0, world_size: int = 1):
+                   min_span: float = 1.0, world_size: int = 1, resolution: int | None = None,
+                   depth_range: torch.Tensor | None = None):
     """The pixel loss averaged over threshold settings (T, T'). Without depth (depth1 None) it is PixPro's
     positives (A_image only, T alone). x*/k* (B, C, F, F); coords (B, 4); depth/valid (B, 1, F, F).
     Returns (loss, mean fraction of cells with positives, mean fraction of A_image's positive pairs that
     A_depth removed: 0 without depth; near 0 means the depth term changes nothing). With depth, a pair where
-    either cell has no valid depth is neither positive nor negative (out of the denominator too)."""
+    either cell has no valid depth is neither positive nor negative (out of the denominator too). `resolution`:
+    the views' size in px (default F * 32), which places the cells; `depth_range` (B, 2): each frame's valid
+    depth range, for minmax normalisation (masks.normalise_depth)."""
     from .masks import depth_mask, image_mask, normalise_depth
 
     f = x1.shape[-1]
     flat = [t.flatten(2) for t in (x1, x2, k1, k2)]
     if depth1 is not None:
-        d1, d2 = normalise_depth(depth1, depth2, valid1, valid2, depth_norm, max_depth, min_span)
+        d1, d2 = normalise_depth(depth1, depth2, valid1, valid2, depth_norm, max_depth, min_span, depth_range)
         unknown = ~(valid1.flatten(1)[:, :, None] & valid2.flatten(1)[:, None, :])  # (B, N, N)
     losses, fracs, pruned = [], [], []
     for t, td in thresholds:
-        mask = image_mask(coords1, coords2, f, t)
+        mask = image_mask(coords1, coords2, f, t, resolution)
         if depth1 is not None:
             both = mask & depth_mask(d1, d2, valid1, valid2, td)
             n_img = mask.sum()  # no image positives at this T: nothing to prune

@@ -9,14 +9,17 @@ from typing import Literal
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    """Pretrain a ResNet18 on build-scannet shards: dpr (image x depth positives), pixpro (image positives) or instance."""
+    """Pretrain a ResNet18 on build-scannet shards: dpr (DPR), pixcontrast, pixpro (PixPro), moco (MoCo v2) or instance."""
 
     data: Path
     """A build-scannet output folder."""
     out: Path
     """Run folder: config.json, metrics.csv, tb/, checkpoints/<step>/, checkpoints/last."""
-    method: Literal["dpr", "pixpro", "instance"] = "dpr"
-    """dpr: pixel loss with A_image x A_depth + alpha * instance; pixpro: the same with A_image only; instance: instance loss only."""
+    method: Literal["dpr", "pixcontrast", "pixpro", "moco", "instance"] = "dpr"
+    """dpr: DPR's pixel contrast on A_image x A_depth + alpha * instance; pixcontrast: the same on A_image only
+    (PixPro's PixContrast ablation); pixpro: PixPro (pixel propagation, consistency on A_image at
+    --pixpro-threshold) + alpha * instance; moco: MoCo v2 (queue, InfoNCE at --moco-tau, constant
+    --moco-momentum); instance: the BYOL-form instance loss alone."""
     epochs: int = 50
     """Passes over the train split."""
     batch_size: int = 1024
@@ -47,6 +50,16 @@ class PretrainConfig:
     min_depth_span: float = 1.0
     """With --depth-norm minmax, the depth range is taken as at least this many metres, so sensor noise on a flat
     wall or table top is not stretched to the whole range (and T' does not prune positives at random)."""
+    pixpro_threshold: float = 0.7
+    """pixpro: T of its positive pairs (PixPro's 0.7)."""
+    pixpro_gamma: float = 2.0
+    """pixpro: the exponent of the propagation's similarity (PixPro's 2)."""
+    queue_size: int = 65536
+    """moco: keys in the queue (MoCo's 65536; inside DDP every rank's keys are gathered before they are queued)."""
+    moco_tau: float = 0.2
+    """moco: InfoNCE temperature (MoCo v2's 0.2)."""
+    moco_momentum: float = 0.999
+    """moco: the key encoder's EMA momentum, constant (MoCo's 0.999); the other methods follow --momentum-start's cosine."""
     low_resolution: int = 112
     """Crop size for the first part of training."""
     high_resolution: int = 224
@@ -81,17 +94,17 @@ class PretrainConfig:
         def flag(name: str) -> str:
             return f"--{name.replace('_', '-')}"
 
-        for name in ("epochs", "batch_size", "low_resolution", "high_resolution", "checkpoint_every"):
+        for name in ("epochs", "batch_size", "low_resolution", "high_resolution", "checkpoint_every", "queue_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{flag(name)} must be >= 1, got {getattr(self, name)}")
         for name in ("max_steps", "num_workers", "keep_checkpoints", "weight_decay", "alpha", "final_lr",
                      "min_depth_span"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{flag(name)} must be >= 0, got {getattr(self, name)}")
-        for name in ("lr", "tau", "max_depth"):
+        for name in ("lr", "tau", "max_depth", "moco_tau", "pixpro_threshold", "pixpro_gamma"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{flag(name)} must be > 0, got {getattr(self, name)}")
-        for name in ("switch_fraction", "momentum_start"):
+        for name in ("switch_fraction", "momentum_start", "moco_momentum"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{flag(name)} must be in [0, 1], got {getattr(self, name)}")
         if not 0.0 <= self.warmup_fraction < 1.0:

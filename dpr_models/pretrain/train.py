@@ -26,7 +26,7 @@ from ..global_bn import convert_to_global_bn
 from ..optim.lars import LARS
 from ..optim.schedules import cosine_lr, momentum
 from .config import PretrainConfig
-from .model import PretrainModel, batch_loss
+from .model import PretrainModel, batch_loss, make_model
 
 log = logging.getLogger(__name__)
 METRICS = ("step", "epoch", "resolution", "loss", "loss_pix", "loss_ins", "positive_fraction",
@@ -52,7 +52,7 @@ def train(cfg: PretrainConfig) -> dict:
     out = Path(cfg.out)
     ckpts = out / "checkpoints"
     torch.manual_seed(cfg.seed)
-    model, ddp = distribute(PretrainModel(cfg.method).to(device), world)
+    model, ddp = distribute(make_model(cfg).to(device), world)
     optimizer = LARS([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
     loader = pretrain_loader(cfg.data, "train", batch_size=cfg.batch_size // world, resolution=cfg.low_resolution,
                              seed=cfg.seed, num_workers=cfg.num_workers, rank=rank, world_size=world,
@@ -97,7 +97,8 @@ def train(cfg: PretrainConfig) -> dict:
         loader.transform.resolution = cfg.resolution(epoch)
         for batch in loader:
             batch = finish(batch, device, loader.transform.resolution)
-            lr, m = cosine_lr(step, total, cfg.lr, cfg.final_lr, cfg.warmup_fraction), momentum(step, total, cfg.momentum_start)
+            lr = cosine_lr(step, total, cfg.lr, cfg.final_lr, cfg.warmup_fraction)
+            m = cfg.moco_momentum if cfg.method == "moco" else momentum(step, total, cfg.momentum_start)
             with autocast:
                 res = train_step(model, ddp, optimizer, batch, cfg, lr, m, world)
             step += 1
@@ -132,11 +133,14 @@ def train(cfg: PretrainConfig) -> dict:
 
 def distribute(model: PretrainModel, world: int):
     """(model, the module to run forward through): on W > 1 ranks, GlobalBatchNorm (statistics over the global
-    batch, as on one device) and DDP. find_unused_parameters: without it the reducer missed gradients that pass
+    batch, as on one device; for moco this stands in for MoCo's shuffled BN) and DDP. find_unused_parameters: without it the reducer missed gradients that pass
     through GlobalBatchNorm's all-reduce (seen with gloo: ranks ended the step with different gradients)."""
     if world == 1:
         return model, model
     model = convert_to_global_bn(model)
+    if model.queue is not None:  # moco: every rank pushes the same gathered keys; no 32 MB broadcast each step
+        torch.nn.parallel.DistributedDataParallel._set_params_and_buffers_to_ignore_for_model(
+            model, ["queue.keys", "queue.ptr"])
     return model, torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
 
 
@@ -152,11 +156,14 @@ def train_step(model, ddp, optimizer, batch: dict, cfg: PretrainConfig, lr: floa
             def forward(self, v1, v2):
                 return ddp(v1, v2)
 
-        res = batch_loss(_Proxy(), batch, cfg, world)
+        res = batch_loss(_Proxy(), batch, cfg, world, model.queue)
     else:
-        res = batch_loss(model, batch, cfg)
+        res = batch_loss(model, batch, cfg, queue=model.queue)
     optimizer.zero_grad(set_to_none=True)
     res["loss"].backward()
     optimizer.step()
     model.momentum_update(m)
+    keys = res.pop("keys", None)
+    if keys is not None:  # moco: this step's keys join the queue after its loss used the old one
+        model.queue.push(keys, world)
     return res

@@ -13,16 +13,21 @@ from dpr_data.scannet.config import BuildScanNetConfig
 GEOMETRY_ONLY = ViewAugment(blur_p=0, solarize_p=0, jitter_p=0, gray_p=0, flip_p=0.5)
 
 
-def test_pooled_cells_are_the_mean_of_their_valid_pixels():
-    h, w, f = 24, 30, 4
+def test_pooled_cells_are_the_mean_of_their_valid_pixels_around_the_encoders_cell_centres():
+    """Cell i of a view of R px is centred on view pixel 32 i (continuous 32 i + 0.5) and spans 32 view pixels
+    around it, clipped to the view: at 112 px, [0, 16.5), [16.5, 48.5), [48.5, 80.5), [80.5, 112)."""
+    h, w, f, r = 56, 70, 4, 112
     depth = np.tile(np.linspace(0.5, 3.0, w, dtype=np.float32), (h, 1))  # a ramp
     depth[::3, ::2] = 0  # invalid pixels
-    depth[:6, :7] = 0  # a whole cell invalid
-    pooled, valid = pool_depth(depth, f)
-    rows, cols = (np.arange(f + 1) * h) // f, (np.arange(f + 1) * w) // f
+    depth[:8, :10] = 0  # a whole cell invalid
+    pooled, valid = pool_depth(depth, r)
+    edges = [(0, 16.5), (16.5, 48.5), (48.5, 80.5), (80.5, 112)]
+    rows = [(int(np.floor(a / r * h + 0.5)), int(np.floor(b / r * h + 0.5))) for a, b in edges]
+    cols = [(int(np.floor(a / r * w + 0.5)), int(np.floor(b / r * w + 0.5))) for a, b in edges]
+    assert pooled.shape == (f, f)
     for i in range(f):
         for j in range(f):
-            cell = depth[rows[i]:rows[i + 1], cols[j]:cols[j + 1]]
+            cell = depth[rows[i][0]:rows[i][1], cols[j][0]:cols[j][1]]
             if (cell > 0).any():
                 assert valid[i, j] and pooled[i, j] == pytest.approx(cell[cell > 0].mean(), rel=1e-6)
             else:
@@ -48,8 +53,9 @@ def test_rgb_and_depth_share_the_crop_and_flip():
         assert left == pytest.approx(min(x0, x1) if not flipped else max(x0, x1), abs=0.03)
         d = v["depth"][0]  # pooled depth runs the same way as the colour
         assert (d[:, 0].mean() > d[:, -1].mean()) == flipped
-        for j in range(4):  # each depth cell holds what the colour of the same cell region shows
-            assert d[:, j].mean() - 1.0 == pytest.approx(red[:, 28 * j:28 * (j + 1)].mean(), abs=0.02)
+        for j in range(4):  # each depth cell holds what the colour of the same cell window shows
+            window = red[:, max(0, 32 * j - 16):min(112, 32 * j + 16)]
+            assert d[:, j].mean() - 1.0 == pytest.approx(window.mean(), abs=0.02)
         assert v["depth"].shape == (1, 4, 4) and v["depth_valid"].all()
     assert 3 < flips < 17
 
@@ -176,13 +182,14 @@ def test_depth_pooling_on_the_device_equals_pool_depth_for_any_box_and_flip():
     depth[1, :20, :25] = 0  # whole invalid cells
     boxes = np.array([[0, 0, 50, 40], [3, 5, 29, 17], [10, 2, 7, 9]])
     flips = np.array([False, True, True])
-    pooled, ok = pool_depth_boxes(torch.from_numpy(depth), torch.from_numpy(boxes), torch.from_numpy(flips), 4)
-    for i, ((x0, y0, cw, ch), fl) in enumerate(zip(boxes, flips)):
-        crop = depth[i, y0:y0 + ch, x0:x0 + cw]
-        ref, ref_ok = pool_depth(np.ascontiguousarray(crop[:, ::-1] if fl else crop), 4)
-        np.testing.assert_allclose(pooled[i, 0].numpy(), ref, rtol=1e-6)
-        assert (ok[i, 0].numpy() == ref_ok).all()
-    assert not ok[1, 0].all()
+    for r in (112, 128):
+        pooled, ok = pool_depth_boxes(torch.from_numpy(depth), torch.from_numpy(boxes), torch.from_numpy(flips), r)
+        for i, ((x0, y0, cw, ch), fl) in enumerate(zip(boxes, flips)):
+            crop = depth[i, y0:y0 + ch, x0:x0 + cw]
+            ref, ref_ok = pool_depth(np.ascontiguousarray(crop[:, ::-1] if fl else crop), r)
+            np.testing.assert_allclose(pooled[i, 0].numpy(), ref, rtol=1e-6)
+            assert (ok[i, 0].numpy() == ref_ok).all()
+        assert not ok[1, 0].all()
 
 
 def test_device_decode_gives_the_device_paths_views(shards, tmp_path):

@@ -52,10 +52,10 @@ def test_the_encoder_checkpoint_round_trips(shards, tmp_path):
 
     from dpr_models.pretrain.model import PretrainModel
 
-    train(cfg(shards, tmp_path / "r", max_steps=2, method="pixpro"))
+    train(cfg(shards, tmp_path / "r", max_steps=2, method="pixcontrast"))
     ck = tmp_path / "r" / "checkpoints" / "last"
     enc = resnet18_encoder(weights=ck / "encoder.safetensors").eval()
-    model = PretrainModel("pixpro")
+    model = PretrainModel("pixcontrast")
     model.load_state_dict(load_file(str(ck / "model.safetensors")))
     x = torch.randn(2, 3, 64, 64)
     torch.testing.assert_close(enc(x), model.encoder.eval()(x), rtol=0, atol=0)
@@ -122,3 +122,38 @@ def test_resume_from_another_working_directory_with_a_relative_path(shards, tmp_
     shutil.copytree(shards, other)
     with pytest.raises(ValueError, match=r"--data .*copy \(the run has .*shards\)"):
         train(cfg(other, tmp_path / "r", resume=True))
+
+
+@pytest.mark.parametrize("method", ["moco", "pixpro"])
+def test_baselines_train_resume_exactly_and_export_torchvision_weights(method, shards, tmp_path):
+    """MoCo v2 (its queue is saved and resumed with the model) and PixPro: a run stopped after 2 steps and resumed
+    logs the uninterrupted run's losses; the encoder loads into torchvision's resnet18 with only fc.* missing."""
+    import torchvision
+    from safetensors.torch import load_file
+
+    kw = dict(method=method, queue_size=16, bf16=False, max_steps=3)
+    full = train(cfg(shards, tmp_path / "full", **kw))
+    train(cfg(shards, tmp_path / "part", **{**kw, "max_steps": 2}))
+    train(cfg(shards, tmp_path / "part", **kw, resume=True))
+    assert [r["loss"] for r in metrics(tmp_path / "part")] == [r["loss"] for r in metrics(tmp_path / "full")]
+    assert full["loss"] == pytest.approx(float(metrics(tmp_path / "part")[-1]["loss"]))
+    ck = tmp_path / "full" / "checkpoints" / "last"
+    state = load_file(str(ck / "model.safetensors"))
+    if method == "moco":
+        assert state["queue.keys"].shape == (16, 128) and int(state["queue.ptr"]) == (3 * 4) % 16
+        assert "predictor.0.weight" not in state and "propagation.transform.weight" not in state
+    else:
+        assert "propagation.transform.weight" in state and "momentum_pixel_projector.0.weight" in state
+    net = torchvision.models.resnet18()
+    missing, unexpected = net.load_state_dict(load_file(str(ck / "encoder.safetensors")), strict=False)
+    assert sorted(missing) == ["fc.bias", "fc.weight"] and not unexpected
+
+
+def test_an_unknown_method_lists_the_choices(tmp_path, capsys):
+    from dpr_models.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--method", "simclr"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert all(m in err for m in ("dpr", "pixcontrast", "pixpro", "moco", "instance")), err
