@@ -2,6 +2,7 @@
 
     pretrain_loader(path, split, batch_size=..., resolution=..., seed=..., num_workers=...)   two-view ScanNet batches
     bc_loader(path, split, batch_size=..., seed=..., num_workers=..., normalize=True)           BC batches
+    pair_loader(path, split, batch_size=..., resolution=..., overlap=(0.3, 0.7))   two frames of a scene (Pri3D)
     FinishViews()(batch, device, resolution)   the device half of any pretrain_loader augment mode
 Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware, resumable (state_dict).
     OnlineObservations(path)   a demos dataset's simulator, observed through the same transform (evaluation)
@@ -18,7 +19,7 @@ from ..errors import DprDataError as DataError  # what a bad path or manifest ra
 _WHERE = {
     "bc_loader": ".bc", "DecodeError": ".decode", "decode_member": ".decode", "FinishViews": ".device",
     "OnlineObservations": ".online", "check_action_size": ".online", "check_task": ".online",
-    "make_state_env": ".online", "pretrain_loader": ".pretrain", "location": ".root", "ShardLoader": ".stream",
+    "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardLoader": ".stream",
     "DemoTrajectories": ".trajectories", "DemoTrajectory": ".trajectories", "demo_trajectories": ".trajectories",
 }
 

@@ -202,15 +202,18 @@ def view_geometry(h: int, w: int, a: ViewAugment, resolution: int, rng: np.rando
 
 def augment_view(rgb: np.ndarray, depth: np.ndarray | DepthPooler, a: ViewAugment, resolution: int,
                  rng: np.random.Generator, scale=(0.08, 1.0), on_device: bool = False,
-                 normalize: bool = True) -> dict[str, np.ndarray]:
+                 normalize: bool = True, geometry: list | None = None) -> dict[str, np.ndarray]:
     """One view of a frame: rgb (H, W, 3) uint8 and its depth on the same grid (metres, or a DepthPooler).
 
     on_device: stop after the geometry (crop, resize, flip, depth pooling) and return the view as uint8
     with its drawn photometric parameters (`aug`), for PhotometricAugment to apply batched on the device.
-    normalize=False: the augmented view stays uint8 (device.FinishViews normalises it)."""
+    normalize=False: the augmented view stays uint8 (device.FinishViews normalises it). `geometry`: a list that
+    receives (box, flip), for callers that map points into the view (the pair stream)."""
     pooler = depth if isinstance(depth, DepthPooler) else DepthPooler(np.ascontiguousarray(depth, np.float32))
     h, w = pooler.shape
     box, flip, coords = view_geometry(h, w, a, resolution, rng, scale)
+    if geometry is not None:
+        geometry.append((box, flip))
     x0, y0, cw, ch = box
     crop = rgb[y0:y0 + ch, x0:x0 + cw]
     # area averaging where a crop shrinks 2x or more; below that bilinear is within about a grey level of it

@@ -15,11 +15,12 @@ class PretrainConfig:
     """A build-scannet output folder."""
     out: Path
     """Run folder: config.json, metrics.csv, tb/, checkpoints/<step>/, checkpoints/last."""
-    method: Literal["dpr", "pixcontrast", "pixpro", "moco", "instance"] = "dpr"
+    method: Literal["dpr", "pixcontrast", "pixpro", "moco", "pri3d", "instance"] = "dpr"
     """dpr: DPR's pixel contrast on A_image x A_depth + alpha * instance; pixcontrast: the same on A_image only
     (PixPro's PixContrast ablation); pixpro: PixPro (pixel propagation, consistency on A_image at
     --pixpro-threshold) + alpha * instance; moco: MoCo v2 (queue, InfoNCE at --moco-tau, constant
-    --moco-momentum); instance: the BYOL-form instance loss alone."""
+    --moco-momentum); pri3d: Pri3D's 2D-2D contrast between two frames of one scene (PointInfoNCE over cells
+    matched through depth and poses; its 2D-3D branch is not built); instance: the BYOL-form instance loss alone."""
     epochs: int = 50
     """Passes over the train split."""
     batch_size: int = 1024
@@ -60,6 +61,12 @@ class PretrainConfig:
     """moco: InfoNCE temperature (MoCo v2's 0.2)."""
     moco_momentum: float = 0.999
     """moco: the key encoder's EMA momentum, constant (MoCo's 0.999); the other methods follow --momentum-start's cosine."""
+    pri3d_tau: float = 0.4
+    """pri3d: PointInfoNCE temperature (PointContrast's and Pri3D's 0.4)."""
+    pri3d_matches: int = 4092
+    """pri3d: matched cell pairs per step (a random subset when the batch has more; Pri3D's 4092)."""
+    pri3d_overlap: tuple[float, float] = (0.3, 0.7)
+    """pri3d: the frame pairs' estimated overlap range (Pri3D's 30%-70%)."""
     low_resolution: int = 112
     """Crop size for the first part of training."""
     high_resolution: int = 224
@@ -94,19 +101,25 @@ class PretrainConfig:
         def flag(name: str) -> str:
             return f"--{name.replace('_', '-')}"
 
-        for name in ("epochs", "batch_size", "low_resolution", "high_resolution", "checkpoint_every", "queue_size"):
+        for name in ("epochs", "batch_size", "low_resolution", "high_resolution", "checkpoint_every", "queue_size",
+                     "pri3d_matches"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{flag(name)} must be >= 1, got {getattr(self, name)}")
         for name in ("max_steps", "num_workers", "keep_checkpoints", "weight_decay", "alpha", "final_lr",
                      "min_depth_span"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{flag(name)} must be >= 0, got {getattr(self, name)}")
-        for name in ("lr", "tau", "max_depth", "moco_tau", "pixpro_threshold", "pixpro_gamma"):
+        for name in ("lr", "tau", "max_depth", "moco_tau", "pixpro_threshold", "pixpro_gamma", "pri3d_tau"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{flag(name)} must be > 0, got {getattr(self, name)}")
         for name in ("switch_fraction", "momentum_start", "moco_momentum"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{flag(name)} must be in [0, 1], got {getattr(self, name)}")
+        lo, hi = self.pri3d_overlap
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"--pri3d-overlap must be a range within [0, 1], got {lo} {hi}")
+        if self.method == "pri3d" and self.augment != "loader":
+            raise ValueError("--method pri3d makes its views in the loader: --augment loader")
         if not 0.0 <= self.warmup_fraction < 1.0:
             raise ValueError(f"--warmup-fraction must be in [0, 1), got {self.warmup_fraction}")
 
@@ -127,4 +140,5 @@ class PretrainConfig:
         from dpr_data.loaders import location
 
         d = asdict(self)
-        return {k: location(v) if isinstance(v, Path) else v for k, v in d.items()}  # where the run really read
+        return {k: location(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v  # as JSON reads back
+                for k, v in d.items()}  # where the run really read

@@ -5,6 +5,7 @@ dpr, pixcontrast:  encoder -> pixel projector (1x1-conv MLP on the map)         
 pixpro:            the same, with x passed through the pixel-propagation module    -> y
 instance:          the instance branch alone (BYOL form)
 moco:              encoder -> pooled -> MLP head (512, 512, 128)                     -> q  (B, 128), a key queue
+pri3d:             encoder -> pixel projector, both views (frames of one scene), no momentum branch -> x1, x2
 momentum:          EMA copies of the encoder and the projectors (not of the predictor or the propagation module)
 """
 
@@ -20,9 +21,10 @@ from ..losses.instance import symmetric_byol_loss
 from ..losses.moco import KeyQueue, moco_infonce
 from ..losses.pixel import GRID, TIED, dpr_pixel_loss
 from ..losses.pixpro import PixelPropagation, pixpro_loss
+from ..losses.pri3d import matched_features, point_info_nce
 from .config import PretrainConfig
 
-PIXEL_METHODS = ("dpr", "pixcontrast", "pixpro")
+PIXEL_METHODS = ("dpr", "pixcontrast", "pixpro", "pri3d")
 
 
 def conv_mlp(cin: int, hidden: int, out: int) -> nn.Sequential:
@@ -46,13 +48,16 @@ class PretrainModel(nn.Module):
             self.instance_projector = nn.Sequential(nn.Linear(c, c), nn.ReLU(inplace=True), nn.Linear(c, moco_dim))
             self.predictor = None
             self.queue = KeyQueue(queue_size, moco_dim)
+        elif method == "pri3d":  # one network for both views: no instance branch, no momentum copies
+            self.instance_projector = self.predictor = self.queue = None
         else:
             self.instance_projector = mlp(c, hidden, proj_dim)
             self.predictor = mlp(proj_dim, hidden, proj_dim)
             self.queue = None
-        self.momentum_encoder = copy.deepcopy(self.encoder)
-        self.momentum_pixel_projector = copy.deepcopy(self.pixel_projector)
-        self.momentum_instance_projector = copy.deepcopy(self.instance_projector)
+        momentum = method != "pri3d"
+        self.momentum_encoder = copy.deepcopy(self.encoder) if momentum else None
+        self.momentum_pixel_projector = copy.deepcopy(self.pixel_projector) if momentum else None
+        self.momentum_instance_projector = copy.deepcopy(self.instance_projector) if momentum else None
         for m in self._momentum_modules():
             for p in m.parameters():
                 p.requires_grad_(False)
@@ -68,7 +73,7 @@ class PretrainModel(nn.Module):
     def momentum_update(self, m: float) -> None:
         """momentum <- m * momentum + (1 - m) * online, parameters and BN statistics alike."""
         for online, mom in self._pairs():
-            if online is None:
+            if online is None or mom is None:
                 continue
             for po, pm in zip(online.parameters(), mom.parameters()):
                 pm.mul_(m).add_(po.detach(), alpha=1 - m)
@@ -85,6 +90,8 @@ class PretrainModel(nn.Module):
                 out["k"] = self.momentum_instance_projector(self.momentum_encoder(view2).mean((2, 3)))
             return out
         f1, f2 = self.encoder(view1), self.encoder(view2)
+        if self.method == "pri3d":
+            return {"x1": self.pixel_projector(f1), "x2": self.pixel_projector(f2)}
         out = {"p1": self.predictor(self.instance_projector(f1.mean((2, 3)))),
                "p2": self.predictor(self.instance_projector(f2.mean((2, 3))))}
         with torch.no_grad():
@@ -117,6 +124,11 @@ def batch_loss(model: PretrainModel, batch: dict, cfg: PretrainConfig, world_siz
 
 
 def _losses(out: dict, batch: dict, cfg: PretrainConfig, world_size: int) -> dict[str, torch.Tensor]:
+    if cfg.method == "pri3d":
+        q, k = matched_features(out["x1"].float(), out["x2"].float(), batch["cell_match"], cfg.pri3d_matches)
+        loss = point_info_nce(q, k, cfg.pri3d_tau)
+        frac = (batch["cell_match"] >= 0).float().mean()
+        return {"loss": loss, "loss_pix": loss, "positive_fraction": frac}
     ins = symmetric_byol_loss(out["p1"].float(), out["p2"].float(), out["z1"].float(), out["z2"].float())
     res = {"loss_ins": ins}
     if cfg.method == "instance":

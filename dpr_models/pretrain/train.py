@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from dpr_data.loaders import FinishViews, pretrain_loader
+from dpr_data.loaders import FinishViews, pair_loader, pretrain_loader
 
 from ..checkpoint import load_checkpoint, prune_checkpoints, save_checkpoint
 from ..devices import resolve_device
@@ -54,9 +54,15 @@ def train(cfg: PretrainConfig) -> dict:
     torch.manual_seed(cfg.seed)
     model, ddp = distribute(make_model(cfg).to(device), world)
     optimizer = LARS([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
-    loader = pretrain_loader(cfg.data, "train", batch_size=cfg.batch_size // world, resolution=cfg.low_resolution,
-                             seed=cfg.seed, num_workers=cfg.num_workers, rank=rank, world_size=world,
-                             pin_memory=device.type == "cuda", augment=cfg.augment, normalize=False)
+    common = dict(batch_size=cfg.batch_size // world, resolution=cfg.low_resolution, seed=cfg.seed,
+                  num_workers=cfg.num_workers, rank=rank, world_size=world, pin_memory=device.type == "cuda",
+                  normalize=False)
+    if cfg.method == "pri3d":  # two frames of one scene, matched through depth and poses
+        loader = pair_loader(cfg.data, "train", overlap=tuple(cfg.pri3d_overlap), **common)
+        views = loader
+    else:
+        loader = pretrain_loader(cfg.data, "train", augment=cfg.augment, **common)
+        views = loader.transform
     finish = FinishViews()  # the device half of the chosen augment mode
     total = cfg.epochs * len(loader)
     step = 0
@@ -94,16 +100,16 @@ def train(cfg: PretrainConfig) -> dict:
     t = time.perf_counter()
     while step < last_stop:
         epoch = loader.epoch
-        loader.transform.resolution = cfg.resolution(epoch)
+        views.resolution = cfg.resolution(epoch)
         for batch in loader:
-            batch = finish(batch, device, loader.transform.resolution)
+            batch = finish(batch, device, views.resolution)
             lr = cosine_lr(step, total, cfg.lr, cfg.final_lr, cfg.warmup_fraction)
             m = cfg.moco_momentum if cfg.method == "moco" else momentum(step, total, cfg.momentum_start)
             with autocast:
                 res = train_step(model, ddp, optimizer, batch, cfg, lr, m, world)
             step += 1
             now = time.perf_counter()
-            row = {"step": step, "epoch": epoch, "resolution": loader.transform.resolution, "lr": lr, "momentum": m,
+            row = {"step": step, "epoch": epoch, "resolution": views.resolution, "lr": lr, "momentum": m,
                    "samples_per_s": cfg.batch_size / (now - t), **{k: float(v.detach()) for k, v in res.items()}}
             ratios = list(optimizer.last_trust_ratios.values())
             if ratios:

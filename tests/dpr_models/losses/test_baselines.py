@@ -61,3 +61,25 @@ def test_pixpro_consistency_is_minus_twice_the_mean_cosine_over_positive_pairs_p
     y_leaf, k_leaf = y.clone().requires_grad_(True), k.clone().requires_grad_(True)
     consistency(y_leaf, k_leaf, pos).backward()
     assert y_leaf.grad.any() and k_leaf.grad is None  # the momentum side is a target, not trained
+
+
+def test_pri3d_point_info_nce_over_the_matched_cells_of_the_batch():
+    from dpr_models.losses.pri3d import matched_features, point_info_nce
+
+    torch.manual_seed(2)
+    x1, x2 = torch.randn(2, 3, 2, 2), torch.randn(2, 3, 2, 2)
+    match = torch.tensor([[1, -1, -1, 0], [-1, 3, -1, -1]])
+    q, k = matched_features(x1, x2, match, max_matches=100)
+    f1, f2 = x1.flatten(2), x2.flatten(2)
+    pairs = [(0, 0, 1), (0, 3, 0), (1, 1, 3)]  # (image, view-1 cell, view-2 cell)
+    assert torch.equal(q, torch.stack([f1[b, :, i] for b, i, _ in pairs]))
+    assert torch.equal(k, torch.stack([f2[b, :, j] for b, _, j in pairs]))
+    tau, want = 0.4, 0.0
+    for m in range(3):
+        logits = [float(F.cosine_similarity(q[m], k[n], 0)) / tau for n in range(3)]
+        want += -(logits[m] - math.log(sum(math.exp(v) for v in logits))) / 3
+    assert float(point_info_nce(q, k, tau)) == pytest.approx(want, rel=1e-5)
+    q2, _ = matched_features(x1, x2, match, max_matches=2)
+    assert len(q2) == 2
+    empty = matched_features(x1, x2, torch.full((2, 4), -1), 10)
+    assert float(point_info_nce(*empty)) == 0.0

@@ -124,10 +124,11 @@ def test_resume_from_another_working_directory_with_a_relative_path(shards, tmp_
         train(cfg(other, tmp_path / "r", resume=True))
 
 
-@pytest.mark.parametrize("method", ["moco", "pixpro"])
+@pytest.mark.parametrize("method", ["moco", "pixpro", "pri3d"])
 def test_baselines_train_resume_exactly_and_export_torchvision_weights(method, shards, tmp_path):
-    """MoCo v2 (its queue is saved and resumed with the model) and PixPro: a run stopped after 2 steps and resumed
-    logs the uninterrupted run's losses; the encoder loads into torchvision's resnet18 with only fc.* missing."""
+    """MoCo v2 (its queue is saved and resumed with the model), PixPro and Pri3D (on frame pairs): a run stopped
+    after 2 steps and resumed logs the uninterrupted run's losses; the encoder loads into torchvision's resnet18
+    with only fc.* missing."""
     import torchvision
     from safetensors.torch import load_file
 
@@ -142,6 +143,9 @@ def test_baselines_train_resume_exactly_and_export_torchvision_weights(method, s
     if method == "moco":
         assert state["queue.keys"].shape == (16, 128) and int(state["queue.ptr"]) == (3 * 4) % 16
         assert "predictor.0.weight" not in state and "propagation.transform.weight" not in state
+    elif method == "pri3d":
+        assert not any(k.startswith("momentum_") for k in state) and "pixel_projector.0.weight" in state
+        assert 0 < float(metrics(tmp_path / "full")[0]["positive_fraction"]) < 1  # share of view-1 cells matched
     else:
         assert "propagation.transform.weight" in state and "momentum_pixel_projector.0.weight" in state
     net = torchvision.models.resnet18()
@@ -156,4 +160,18 @@ def test_an_unknown_method_lists_the_choices(tmp_path, capsys):
         main(["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "r"), "--method", "simclr"])
     assert e.value.code == 2
     err = capsys.readouterr().err
-    assert all(m in err for m in ("dpr", "pixcontrast", "pixpro", "moco", "instance")), err
+    assert all(m in err for m in ("dpr", "pixcontrast", "pixpro", "moco", "pri3d", "instance")), err
+
+
+def test_pri3d_without_frame_pairs_is_one_line(shards, tmp_path, capsys):
+    from dpr_models.cli import main
+
+    args = ["pretrain", "--data", str(shards), "--out", str(tmp_path / "r"), "--method", "pri3d", "--batch-size", "2",
+            "--num-workers", "0", "--no-progress"]
+    assert main([*args, "--pri3d-overlap", "0.001", "0.01"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no frame pair overlapping by 0%-1%" in err[0] and "scene0000_00" in err[0], err
+    with pytest.raises(SystemExit) as e:  # refused while parsing, as every option that cannot be
+        main([*args, "--augment", "device"])
+    assert e.value.code == 2 and "--augment loader" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

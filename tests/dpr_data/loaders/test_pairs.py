@@ -1,0 +1,100 @@
+"""The frame-pair stream (Pri3D) on the built-in sample: planning, matches, DDP split, resume, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dpr_data.errors import DprDataError
+from dpr_data.loaders.pairs import epoch_pairs, match_cells, pair_loader
+from dpr_data.scannet.build import build_scannet
+from dpr_data.scannet.config import BuildScanNetConfig
+
+
+@pytest.fixture(scope="module")
+def shards(sample_source, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pairs") / "out"
+    build_scannet(BuildScanNetConfig(source=sample_source, out=out, frame_skip=2, workers=1, progress=False))
+    return out
+
+
+def keys(loader):
+    return [(a, b) for batch in loader for a, b in zip(batch["key1"], batch["key2"])]
+
+
+def test_pairs_are_two_frames_of_one_scene_that_really_overlap(shards):
+    L = pair_loader(shards, "train", batch_size=4, resolution=64, seed=0)
+    pairs, overlaps, matched = [], [], []
+    for b in L:
+        assert b["view1"].shape == (4, 3, 64, 64) and b["cell_match"].shape == (4, 4)
+        pairs += list(zip(b["key1"], b["key2"]))
+        overlaps += b["overlap"].tolist()
+        matched += (b["cell_match"] >= 0).sum(1).tolist()
+    assert all(a.split("/")[0] == b.split("/")[0] and a != b for a, b in pairs)
+    assert len(pairs) == len(L) * 4 == 4 * (len(L.plan.partners) // 4)
+    # planned from poses alone, checked on the decoded depths: most pairs overlap as asked
+    assert np.median(overlaps) > 0.2 and np.mean(np.array(overlaps) > 0.1) > 0.75, overlaps
+    assert np.mean(matched) > 1
+    assert keys(pair_loader(shards, "train", batch_size=4, resolution=64, seed=0)) == pairs  # deterministic
+    assert keys(pair_loader(shards, "train", batch_size=4, resolution=64, seed=1)) != pairs
+
+
+def test_match_cells_follow_the_crops_and_flips():
+    ys, xs = np.mgrid[0:96, 0:128]
+    p = np.stack([xs.ravel(), ys.ravel()], 1).astype(float)
+    box = (0, 0, 128, 96)
+    same = match_cells(p, p, (box, False), (box, False), 64)  # the same view of the same pixels: cell i -> cell i
+    assert (same == np.arange(4)).all() if len(same) == 4 else (same == np.arange(len(same))).all()
+    flipped = match_cells(p, p, (box, False), (box, True), 64)
+    # view 2 is the mirror image: cell (r, c) of view 1 (centre u = 32 c + 0.5) shows view-2 position 64 - u,
+    # which lies in the window of cell round((63.5 - 32 c - 0.5) / 32)
+    for r in range(2):
+        for c in range(2):
+            want = int(np.clip(np.floor((64 - (32 * c + 0.5) - 0.5) / 32 + 0.5), 0, 1))
+            assert flipped[r * 2 + c] == r * 2 + want
+    shifted = match_cells(p, p + [32 * 128 / 64, 0], (box, False), (box, False), 64)  # one view cell to the right
+    # cell 1's centre lands outside view 2; the matches nearest it that stay inside are in view 2's cell 1
+    assert shifted[0] == 1 and shifted[2] == 3 and shifted[1] == 1
+
+
+def test_ranks_split_the_pairs_and_a_resumed_loader_continues_exactly(shards):
+    kw = dict(batch_size=2, resolution=64, seed=3)
+    r0 = keys(pair_loader(shards, "train", rank=0, world_size=2, **kw))
+    r1 = keys(pair_loader(shards, "train", rank=1, world_size=2, **kw))
+    assert len(r0) == len(r1) > 0 and not set(r0) & set(r1)
+    full = pair_loader(shards, "train", num_workers=2, **kw)
+    ref = keys(full)
+    part = pair_loader(shards, "train", num_workers=2, **kw)
+    got = []
+    for i, b in enumerate(part):
+        got += list(zip(b["key1"], b["key2"]))
+        if i == 2:
+            break
+    state = part.state_dict()
+    resumed = pair_loader(shards, "train", num_workers=2, **kw)
+    resumed.load_state_dict(state)
+    assert got + keys(resumed) == ref
+    plan = full.plan
+    assert set(ref) <= {(plan.frames[a].key, plan.frames[b].key) for a, b in epoch_pairs(plan, 3, 0)}
+
+
+def test_bad_input_is_one_line_or_skipped_and_named(shards, tmp_path, caplog):
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    # estimates are multiples of 1/64: none lies in (0.1%, 1%)
+    with pytest.raises(DprDataError, match=r"no frame pair overlapping by 0%-1% \(scene0000_00: no two of its"):
+        pair_loader(shards, "train", batch_size=2, overlap=(0.001, 0.01))
+    one = tmp_path / "one"
+    shutil.copytree(shards, one)
+    rows = pq.read_table(one / "index.parquet").to_pylist()
+    next(r for r in rows if r["split"] == "train")["scene"] = "scene0999_00"  # a scene of a single frame
+    pq.write_table(pa.Table.from_pylist(rows), one / "index.parquet")
+    L = pair_loader(one, "train", batch_size=2)
+    assert L.plan.skipped == {"scene0999_00": "a single frame"} and len(L) > 0
+    assert "scene scene0999_00 gives no frame pair (a single frame)" in caplog.text
+    pq.write_table(pa.Table.from_pylist(rows).drop(["camera_to_world"]), one / "index.parquet")
+    with pytest.raises(DprDataError, match="has no camera_to_world column"):
+        pair_loader(one, "train", batch_size=2)
