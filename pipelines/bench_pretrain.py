@@ -2,10 +2,12 @@
 
     python pipelines/bench_pretrain.py [--steps 12] [--batch-size 32] [--resolution 112] [--device auto]
                                        [--augment loader|device|device-decode] [--workers 2] [--frames 200]
-                                       [--methods instance moco pixcontrast pixpro dpr]
+                                       [--methods instance moco pixcontrast pixpro pri3d dpr] [--streams-only]
 
 Source: build-scannet shards of a make-sample source. Each method trains --steps steps at a fixed
-resolution (the first two are warm-up and not counted); samples/s is the median over the rest.
+resolution (the first two are warm-up and not counted); samples/s is the median over the rest. Then the two
+streams alone, in this process (one core, no workers): the frame-pair stream (pri3d's: two frames decoded, their
+correspondences, two views) against the single-frame two-view stream, samples/s over --stream-batches batches.
 """
 
 from __future__ import annotations
@@ -28,8 +30,10 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2, help="DataLoader workers")
     ap.add_argument("--frames", type=int, default=200, help="frames in the sample source")
     ap.add_argument("--work", type=Path, default=Path("bench_out/pretrain"))
-    ap.add_argument("--methods", nargs="+", default=["instance", "moco", "pixcontrast", "pixpro", "dpr"],
+    ap.add_argument("--methods", nargs="+", default=["instance", "moco", "pixcontrast", "pixpro", "pri3d", "dpr"],
                     help="the first is the baseline of the ratios")
+    ap.add_argument("--stream-batches", type=int, default=8)
+    ap.add_argument("--streams-only", action="store_true", help="only the loader comparison")
     a = ap.parse_args()
     import torch
 
@@ -47,17 +51,48 @@ def main() -> None:
         build_scannet(BuildScanNetConfig(source=source, out=shards, frame_skip=1, max_invalid_depth=1.0,
                                          progress=False))
     rows = []
-    for method in a.methods:
+    for method in ([] if a.streams_only else a.methods):
         run = a.work / f"run-{method}"
         shutil.rmtree(run, ignore_errors=True)
         train(PretrainConfig(data=shards, out=run, method=method, batch_size=a.batch_size, epochs=100,
-                             low_resolution=a.resolution, high_resolution=a.resolution, num_workers=a.workers, augment=a.augment,
+                             low_resolution=a.resolution, high_resolution=a.resolution, num_workers=a.workers,
+                             augment=a.augment if method != "pri3d" else "loader",  # pairs: made in the loader
                              max_steps=a.steps, checkpoint_every=10**9, device=a.device, progress=False))
         with open(run / "metrics.csv") as f:
             sps = [float(r["samples_per_s"]) for r in csv.DictReader(f)][2:]
         rows.append((method, statistics.median(sps)))
     device = a.device if a.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
-    print(f"pretraining at {a.resolution} px, batch {a.batch_size}, on {device} ({torch.get_num_threads()} threads), "
+    if rows:
+        print_methods(a, rows, device, torch.get_num_threads())
+    streams(a, shards)
+
+
+def streams(a, shards: Path) -> None:
+    import time
+
+    from dpr_data.loaders import pair_loader, pretrain_loader
+
+    rates = {}
+    for name, make in (("single-frame", pretrain_loader), ("frame-pair", pair_loader)):
+        loader = make(shards, "train", batch_size=a.batch_size, resolution=a.resolution, seed=0, num_workers=0,
+                      normalize=False)
+        it = iter(loader)
+        next(it)  # warm-up
+        t, n = time.perf_counter(), 0
+        for _ in range(a.stream_batches):
+            try:
+                n += len(next(it)["view1"])
+            except StopIteration:
+                it = iter(loader)
+        rates[name] = n / (time.perf_counter() - t)
+    print(f"\nstreams at {a.resolution} px, batch {a.batch_size}, one core (no workers)")
+    print(f"{'stream':<14}{'samples/s':>11}{'vs single-frame':>18}")
+    for name, r in rates.items():
+        print(f"{name:<14}{r:>11.1f}{r / rates['single-frame']:>17.2f}x")
+
+
+def print_methods(a, rows: list, device: str, threads: int) -> None:
+    print(f"pretraining at {a.resolution} px, batch {a.batch_size}, on {device} ({threads} threads), "
           f"augment={a.augment}, {a.workers} workers")
     print(f"{'method':<12}{'samples/s':>11}{'vs ' + rows[0][0]:>15}")
     for m, s in rows:

@@ -107,8 +107,9 @@ PRESETS = {
                              "--num-workers", "0", "--no-bf16"), moco_queue=64,
                    bc=("--epochs", "4", "--eval-every", "2", "--batch-size", "32", "--num-workers", "0", "--episodes",
                        "4", "--max-episode-steps", "100", "--workers", "2")),
+    # the paper reports two runs per cell (--seeds to change)
     "paper": Preset(tasks=("PickCube-v1", "StackCube-v1", "PickSingleYCB-v1"), methods=METHODS,
-                    proprio=("inject", "none"), seeds=(0, 1, 2), trajectories=1000, image_size=128,
+                    proprio=("inject", "none"), seeds=(0, 1), trajectories=1000, image_size=128,
                     pretrain=(), bc=("--epochs", "400", "--eval-every", "40", "--episodes", "100", "--workers", "8")),
 }
 
