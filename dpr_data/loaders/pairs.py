@@ -38,7 +38,7 @@ from ..geometry import correspondences
 from .cells import ENCODER_STRIDE, feature_cells
 from .decode import DecodeError, decode_member
 from .plan import ShardSpan
-from .pretrain import VIEW1, VIEW2, DepthPooler, augment_view
+from .pretrain import VIEW1, VIEW2, augment_view
 from .root import ShardRoot, check_kind
 from .stream import dist_info, iter_span
 
@@ -240,10 +240,8 @@ class _PairStream(IterableDataset):
         T1, T2 = (np.asarray(m["camera_to_world"], np.float64).reshape(4, 4) for m in (m1, m2))
         p1, p2 = correspondences(sub, K1, T1, dm2, K2, T2, l.max_depth_error)
         geo1, geo2 = [], []
-        v1 = augment_view(rgb1, DepthPooler(d1, u1), VIEW1, l.resolution, rng, l.scale, normalize=l.normalize,
-                          geometry=geo1)
-        v2 = augment_view(rgb2, DepthPooler(d2, u2), VIEW2, l.resolution, rng, l.scale, normalize=l.normalize,
-                          geometry=geo2)
+        v1 = augment_view(rgb1, None, VIEW1, l.resolution, rng, l.scale, normalize=l.normalize, geometry=geo1)
+        v2 = augment_view(rgb2, None, VIEW2, l.resolution, rng, l.scale, normalize=l.normalize, geometry=geo2)
         return {"view1": v1["view"], "view2": v2["view"], "coords1": v1["coords"], "coords2": v2["coords"],
                 "cell_match": match_cells(p1, p2, geo1[0], geo2[0], l.resolution),
                 "overlap": np.float32(len(p1) * s * s / d1.size),

@@ -200,7 +200,7 @@ def view_geometry(h: int, w: int, a: ViewAugment, resolution: int, rng: np.rando
     return (x0, y0, cw, ch), flip, (coords[[2, 1, 0, 3]] if flip else coords)
 
 
-def augment_view(rgb: np.ndarray, depth: np.ndarray | DepthPooler, a: ViewAugment, resolution: int,
+def augment_view(rgb: np.ndarray, depth: np.ndarray | DepthPooler | None, a: ViewAugment, resolution: int,
                  rng: np.random.Generator, scale=(0.08, 1.0), on_device: bool = False,
                  normalize: bool = True, geometry: list | None = None) -> dict[str, np.ndarray]:
     """One view of a frame: rgb (H, W, 3) uint8 and its depth on the same grid (metres, or a DepthPooler).
@@ -209,8 +209,11 @@ def augment_view(rgb: np.ndarray, depth: np.ndarray | DepthPooler, a: ViewAugmen
     with its drawn photometric parameters (`aug`), for PhotometricAugment to apply batched on the device.
     normalize=False: the augmented view stays uint8 (device.FinishViews normalises it). `geometry`: a list that
     receives (box, flip), for callers that map points into the view (the pair stream)."""
-    pooler = depth if isinstance(depth, DepthPooler) else DepthPooler(np.ascontiguousarray(depth, np.float32))
-    h, w = pooler.shape
+    if depth is None:  # colour only (the pair stream, which matches cells through its own geometry)
+        pooler, (h, w) = None, rgb.shape[:2]
+    else:
+        pooler = depth if isinstance(depth, DepthPooler) else DepthPooler(np.ascontiguousarray(depth, np.float32))
+        h, w = pooler.shape
     box, flip, coords = view_geometry(h, w, a, resolution, rng, scale)
     if geometry is not None:
         geometry.append((box, flip))
@@ -222,8 +225,10 @@ def augment_view(rgb: np.ndarray, depth: np.ndarray | DepthPooler, a: ViewAugmen
     img8 = cv2.resize(crop, (resolution, resolution), interpolation=interp)
     if flip:
         img8 = cv2.flip(img8, 1)
-    pooled, valid = pooler.pool(box, flip, resolution)
-    out = {"coords": coords, "depth": pooled[None], "depth_valid": valid[None]}
+    out = {"coords": coords}
+    if pooler is not None:
+        pooled, valid = pooler.pool(box, flip, resolution)
+        out.update(depth=pooled[None], depth_valid=valid[None])
     if on_device:
         return {"view": np.ascontiguousarray(img8.transpose(2, 0, 1)), **out, "aug": photometric_params(a, rng)}
     return {"view": photometric_u8(img8, photometric_params(a, rng), normalize), **out}
