@@ -16,12 +16,15 @@ interrupted ones resumed):
      over seeds, the paper's number beside ours), OUT/plots/<task>.png (success rate against epoch)
 
 Methods: scratch; supervised (a local ImageNet resnet18 file, --supervised-weights; skipped without it);
-moco (MoCo v2), pixpro (PixPro), dpr (each pretrained here on the ScanNet shards); rgbd (RGBD fusion: a
+moco (MoCo v2), pixpro (PixPro), pri3d (Pri3D's 2D-2D branch, on frame pairs), dpr (each pretrained here on
+the ScanNet shards); rgbd (RGBD fusion: a
 4-channel encoder on RGB + depth, initialised like supervised when weights are given). --methods may add
 instance (the BYOL-form instance loss alone) and pixcontrast (DPR's loss without the depth mask), ablations
 outside the paper's table.
-Pri3D is listed with the paper's number only (not reimplemented yet). The paper's numbers (Tables I and III)
-are printed beside ours (PAPER_TABLE_I, PAPER_TABLE_III).
+The paper's numbers (Tables I and III) are printed beside ours (PAPER_TABLE_I, PAPER_TABLE_III); Pri3D's row
+shows the paper's number even where it was not run. The paper preset adds ManiSkill 2's soft-body tasks Fill-v0,
+Hang-v0, Excavate-v0 from --ms2-dir files (trained, not evaluated: their simulator needs CUDA and ManiSkill 2)
+and runs two seeds, as the paper does.
 """
 
 from __future__ import annotations
@@ -41,10 +44,14 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from shipped_experts import expert_for  # noqa: E402
 
+# ManiSkill 2's soft-body tasks: their demos come from ManiSkill 2 files (--ms2-dir, convert-demos); ManiSkill 2's
+# soft-body simulator needs CUDA and ManiSkill 2 itself, so their policies are trained here but not evaluated
+MS2_SOFT_BODY = ("Fill-v0", "Hang-v0", "Excavate-v0")
+
 log = logging.getLogger("paper_table")
-METHODS = ("scratch", "supervised", "moco", "pixpro", "dpr", "rgbd")  # the paper's Table I rows we train
+METHODS = ("scratch", "supervised", "moco", "pixpro", "pri3d", "dpr", "rgbd")  # the paper's Table I rows
 ABLATIONS = ("instance", "pixcontrast")
-PRETRAINED = ("moco", "pixpro", "dpr", *ABLATIONS)
+PRETRAINED = ("moco", "pixpro", "pri3d", "dpr", *ABLATIONS)
 LABELS = {"scratch": "Scratch", "supervised": "ImageNet supervised", "moco": "MoCo v2", "pixpro": "PixPro",
           "dpr": "DPR (ours)", "rgbd": "RGBD fusion", "pri3d": "Pri3D", "instance": "Instance (BYOL form)",
           "pixcontrast": "PixContrast (DPR without depth)"}
@@ -108,7 +115,7 @@ PRESETS = {
                    bc=("--epochs", "4", "--eval-every", "2", "--batch-size", "32", "--num-workers", "0", "--episodes",
                        "4", "--max-episode-steps", "100", "--workers", "2")),
     # the paper reports two runs per cell (--seeds to change)
-    "paper": Preset(tasks=("PickCube-v1", "StackCube-v1", "PickSingleYCB-v1"), methods=METHODS,
+    "paper": Preset(tasks=("PickCube-v1", "StackCube-v1", "PickSingleYCB-v1", *MS2_SOFT_BODY), methods=METHODS,
                     proprio=("inject", "none"), seeds=(0, 1), trajectories=1000, image_size=128,
                     pretrain=(), bc=("--epochs", "400", "--eval-every", "40", "--episodes", "100", "--workers", "8")),
 }
@@ -135,6 +142,10 @@ class GridConfig:
     """A folder of demos task folders <task>/ (default: collect-demos into OUT/data/demos)."""
     supervised_weights: Path | None = None
     """A local torchvision resnet18 ImageNet state dict (.pth or .safetensors); without it 'supervised' is skipped."""
+    ms2_dir: Path | None = None
+    """A folder of ManiSkill 2 files replayed with ManiSkill 2's own tool (rgbd, pd_ee_delta_pose), one <Task>*.h5
+    per soft-body task (Fill-v0, Hang-v0, Excavate-v0): converted into the demos; a soft-body task without one
+    (and not in --demos) is skipped with a line saying so."""
     demo_expert: Literal["shipped", "motion-planning"] = "shipped"
     """Who collects the demos (without --demos): the state expert shipped in experts/<task>/ where there is one
     (the paper's data came from DAPG experts), else ManiSkill's motion planner."""
@@ -181,6 +192,26 @@ def _run(prog: str, run: Path, args: list[str], meta: dict) -> None:
     (run / "done.json").write_text(json.dumps({**meta, "args": args}))
 
 
+def soft_body_demos(cfg: GridConfig, demos: Path, tasks: tuple[str, ...]) -> tuple[str, ...]:
+    """The tasks that have demos: ManiSkill 2 soft-body tasks converted from --ms2-dir (unless --demos holds them),
+    the others as given; a soft-body task with neither is skipped, said in one line."""
+    kept = []
+    for task in tasks:
+        if task not in MS2_SOFT_BODY or (demos / task / "manifest.json").exists():
+            kept.append(task)
+            continue
+        files = sorted(cfg.ms2_dir.glob(f"{task}*.h5")) if cfg.ms2_dir else []
+        if len(files) > 1:
+            raise SystemExit(f"paper_table: {cfg.ms2_dir}: several {task} files ({', '.join(f.name for f in files)}); "
+                             "keep one")
+        if not files:
+            print(f"paper_table: skipping {task} (no ManiSkill 2 file for it: --ms2-dir)", flush=True)
+            continue
+        _call("dpr-data", ["convert-demos", str(files[0]), "--out", str(demos), "--depth"])
+        kept.append(task)
+    return tuple(kept)
+
+
 def data_stage(cfg: GridConfig, p: Preset, tasks: tuple[str, ...], methods: tuple[str, ...]) -> tuple[Path, Path]:
     data = cfg.out / "data"
     scannet = cfg.scannet
@@ -193,7 +224,7 @@ def data_stage(cfg: GridConfig, p: Preset, tasks: tuple[str, ...], methods: tupl
     if demos is None:
         demos = data / "demos"
         depth = ["--depth"] if "rgbd" in methods else []
-        for task in tasks:
+        for task in (t for t in tasks if t not in MS2_SOFT_BODY):
             expert = expert_for(task) if cfg.demo_expert == "shipped" else None
             _call("dpr-data", ["collect-demos", "--task", task, "--out", str(demos), "--num-trajectories",
                                str(p.trajectories), "--image-size", str(p.image_size), *depth, "--workers", "1",
@@ -234,6 +265,8 @@ def bc_stage(cfg: GridConfig, p: Preset, demos: Path, tasks, methods, seeds, pre
                     run = run_dir(cfg, task, method, proprio, seed)
                     args = ["bc", "--demos", str(demos / task), "--out", str(run), *enc, "--proprio", proprio,
                             "--seed", str(seed), *p.bc, *shlex.split(cfg.bc_args)]
+                    if task in MS2_SOFT_BODY:  # trained, not evaluated: ManiSkill 2's soft bodies need CUDA
+                        args += ["--eval-every", "0"]
                     _run("dpr-train", run, args, {"task": task, "method": method, "proprio": proprio, "seed": seed})
 
 
@@ -272,7 +305,7 @@ def write_results(cfg: GridConfig, rows: list[dict]) -> None:
     tasks = sorted({r["task"] for r in rows})
     lines = ["| Method | Proprio | " + " | ".join(f"{t} (ours) | {t} (paper)" for t in tasks) + " |",
              "|---|---|" + "---|---|" * len(tasks)]
-    for method in (*METHODS, *ABLATIONS, "pri3d"):
+    for method in (*METHODS, *ABLATIONS):
         for proprio in ("inject", "concat", "none"):
             mine = [r for r in rows if r["method"] == method and r["proprio"] == proprio]
             if not mine and not (method == "pri3d" and proprio == "inject"):
@@ -281,7 +314,9 @@ def write_results(cfg: GridConfig, rows: list[dict]) -> None:
             for t in tasks:
                 vals = [r["success_rate"] for r in mine if r["task"] == t and r["success_rate"] is not None]
                 paper = paper_number(method, t, proprio)
-                cells += [_cell(vals), "-" if paper is None else f"{paper:.1f}"]
+                trained = t in MS2_SOFT_BODY and any(r["task"] == t for r in mine)
+                cells += ["trained, not evaluated" if trained and not vals else _cell(vals),
+                          "-" if paper is None else f"{paper:.1f}"]
             lines.append(f"| {LABELS[method]} | {proprio} | " + " | ".join(cells) + " |")
     n_eps = sorted({r["episodes"] for r in rows if r["episodes"]})
     lines += ["", f"Success rate (%, success_once: solved at any step, ManiSkill 2's criterion) of the best online "
@@ -291,7 +326,9 @@ def write_results(cfg: GridConfig, rows: list[dict]) -> None:
                   f"optimistic estimate). Preset: {cfg.preset}. Paper columns: Table I of arXiv 2401.09038 (ManiSkill 2 "
                   "tasks; MoCo, PixPro and supervised pretrained on ImageNet, Pri3D and DPR on ScanNet; ours are all "
                   "pretrained on ScanNet) and, without proprioception, its Table III (Fill only); '-': "
-                  "the paper reports none."]
+                  "the paper reports none. Fill-v0, Hang-v0, Excavate-v0 (ManiSkill 2 soft-body tasks): policies "
+                  "trained on converted ManiSkill 2 demos; evaluating them needs ManiSkill 2's soft-body simulator "
+                  "(CUDA), which this toolkit does not run."]
     (out / "table.md").write_text("\n".join(lines) + "\n")
     plot(cfg, rows, tasks)
 
@@ -319,7 +356,8 @@ def plot(cfg: GridConfig, rows: list[dict], tasks: list[str]) -> None:
         ax.set(title=f"{task}: success rate during BC", xlabel="epoch", ylabel="success rate (%)", ylim=(-5, 105))
         ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:  # a task trained but not evaluated has no curve
+            ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(cfg.out / "plots" / f"{task}.png")
         plt.close(fig)
@@ -339,6 +377,7 @@ def main(cfg: GridConfig) -> int:
                                                               vars(cfg).items()}, "preset": vars(p)}, indent=1))
     if not cfg.table_only:
         scannet, demos = data_stage(cfg, p, tasks, methods)
+        tasks = soft_body_demos(cfg, demos, tasks)
         pretrained = pretrain_stage(cfg, p, scannet, methods) if scannet else {}
         bc_stage(cfg, p, demos, tasks, methods, seeds, pretrained)
     rows = gather(cfg)

@@ -36,3 +36,23 @@ def test_the_papers_numbers_stand_beside_ours():
     assert paper_number("scratch", "Excavate-v0", "inject") == 20.1 and paper_number("rgbd", "StackCube-v1", "inject") == 90.1
     assert paper_number("dpr", "Fill-v0", "none") == 64.0 and paper_number("pri3d", "Fill-v0", "inject") == 57.4
     assert paper_number("dpr", "PickCube-v1", "none") is None and paper_number("dpr", "NoSuch-v1", "inject") is None
+
+
+def test_soft_body_tasks_come_from_ms2_files_and_are_trained_not_evaluated(tmp_path, capsys):
+    import pytest
+    from paper_table import GridConfig, main
+
+    from tests.dpr_data.maniskill.test_convert import MS2, _soft_body
+
+    if not MS2.exists():
+        pytest.skip(f"fixture missing: {MS2}")
+    ms2 = tmp_path / "ms2"
+    _soft_body(ms2, "Fill-v0", lambda g: g[:, :2])  # Hang-v0 has no file: skipped, said
+    cfg = GridConfig(out=tmp_path / "grid", tasks=("Fill-v0", "Hang-v0"), methods=("scratch",), ms2_dir=ms2,
+                     demos=tmp_path / "demos", bc_args="--epochs 1 --batch-size 8 --num-workers 0 --no-progress")
+    assert main(cfg) == 0
+    out = capsys.readouterr().out
+    assert "$ dpr-data convert-demos" in out and "skipping Hang-v0 (no ManiSkill 2 file for it: --ms2-dir)" in out
+    assert "--eval-every 0" in next(ln for ln in out.splitlines() if ln.startswith("$ dpr-train bc"))
+    row = next(ln for ln in (tmp_path / "grid" / "table.md").read_text().splitlines() if ln.startswith("| Scratch"))
+    assert row.rstrip().endswith("| trained, not evaluated | 42.5 |"), row
