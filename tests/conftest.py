@@ -49,6 +49,18 @@ def sample_source(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.fixture(scope="session")
+def shards_skip2(sample_source, tmp_path_factory) -> Path:
+    """The sample built with --frame-skip 2 (10 train frames), shared by the pretraining and frame-pair tests:
+    read only."""
+    from dpr_data.scannet.build import build_scannet
+    from dpr_data.scannet.config import BuildScanNetConfig
+
+    out = tmp_path_factory.mktemp("skip2") / "shards"
+    build_scannet(BuildScanNetConfig(source=sample_source, out=out, frame_skip=2, workers=1, progress=False))
+    return out
+
+
 @pytest.fixture
 def source_copy(sample_source, tmp_path) -> Path:
     """A private copy of the sample source, for tests that damage it."""

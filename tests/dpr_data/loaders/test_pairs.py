@@ -7,15 +7,11 @@ import pytest
 
 from dpr_data.errors import DprDataError
 from dpr_data.loaders.pairs import epoch_pairs, match_cells, pair_loader
-from dpr_data.scannet.build import build_scannet
-from dpr_data.scannet.config import BuildScanNetConfig
 
 
 @pytest.fixture(scope="module")
-def shards(sample_source, tmp_path_factory):
-    out = tmp_path_factory.mktemp("pairs") / "out"
-    build_scannet(BuildScanNetConfig(source=sample_source, out=out, frame_skip=2, workers=1, progress=False))
-    return out
+def shards(shards_skip2):
+    return shards_skip2  # 10 train frames, shared (tests/conftest.py)
 
 
 def keys(loader):

@@ -103,13 +103,24 @@ def test_recorded_actions_replayed_from_the_seed_succeed_and_proprio_equals_the_
     env.close()
 
 
-def test_stack_cube_has_both_views_and_its_goal(tmp_path):
-    m = collect_demos(CollectDemosConfig(task="StackCube-v1", out=tmp_path, num_trajectories=1, workers=1,
+def test_stack_cube_has_both_views_its_goal_and_depth_when_asked(tmp_path):
+    """One collection (they cost 30 s each): StackCube's two views and goal, and the depth members of --depth."""
+    from dpr_data.loaders import bc_loader
+
+    m = collect_demos(CollectDemosConfig(task="StackCube-v1", out=tmp_path, num_trajectories=1, workers=1, depth=True,
                                          progress=False))
-    assert verify(tmp_path / "StackCube-v1").ok and m.cameras == ["base_camera", "hand_camera"]
-    s = task_samples(tmp_path / "StackCube-v1")["000000/0000"]
+    task_dir = tmp_path / "StackCube-v1"
+    assert verify(task_dir).ok and m.cameras == ["base_camera", "hand_camera"] and m.model_extra["depth"]
+    s = task_samples(task_dir)["000000/0000"]
     goal = decode_member("npy", s["goal.npy"])
     assert goal.shape == (3,) and 0.03 < goal[2] < 0.07  # on top of cube B, resting on the table
+    s = task_samples(task_dir)["000000/0005"]
+    for cam in m.cameras:
+        d = decode_member(f"{cam}.depth.png", s[f"{cam}.depth.png"])
+        assert d.dtype == np.uint16 and d.shape == (128, 128)
+        assert 50 < np.median(d[d > 0]) < 5000 and d.std() > 10  # millimetres of a real scene, not a constant
+    b = next(iter(bc_loader(task_dir, "train", batch_size=4, depth=True, normalize=False)))
+    assert b["images"].shape[1] == 4  # RGB + depth channel for the rgbd variant
 
 
 @pytest.mark.slow  # 80 s; the same worker_pool's Ctrl-C is tested in make test by build-scannet's and test_workers.py
@@ -155,19 +166,3 @@ def test_a_worker_that_cannot_start_is_one_line(tmp_path):
     assert r.returncode == 1 and "Traceback" not in r.stderr and "BrokenProcessPool" not in r.stderr, r.stderr
     line = r.stderr.strip().splitlines()[-1]
     assert line.startswith("dpr-data: error: PickCube-v1: ") and "pd_bogus" in line, line
-
-
-def test_depth_members_when_asked(tmp_path):
-    from dpr_data.loaders import bc_loader
-
-    m = collect_demos(CollectDemosConfig(task="PickCube-v1", out=tmp_path, num_trajectories=1, depth=True,
-                                         progress=False))
-    task_dir = tmp_path / "PickCube-v1"
-    assert m.model_extra["depth"] and verify(task_dir).ok
-    s = task_samples(task_dir)["000000/0005"]
-    for cam in m.cameras:
-        d = decode_member(f"{cam}.depth.png", s[f"{cam}.depth.png"])
-        assert d.dtype == np.uint16 and d.shape == (128, 128)
-        assert 50 < np.median(d[d > 0]) < 5000 and d.std() > 10  # millimetres of a real scene, not a constant
-    b = next(iter(bc_loader(task_dir, "train", batch_size=4, depth=True, normalize=False)))
-    assert b["images"].shape[1] == 4  # RGB + depth channel for the rgbd variant

@@ -8,18 +8,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from dpr_data.scannet.build import build_scannet
-from dpr_data.scannet.config import BuildScanNetConfig
 from dpr_models.encoders import resnet18_encoder
 from dpr_models.pretrain.config import PretrainConfig
 from dpr_models.pretrain.train import train
 
 
 @pytest.fixture(scope="module")
-def shards(sample_source, tmp_path_factory):
-    out = tmp_path_factory.mktemp("pt") / "shards"
-    build_scannet(BuildScanNetConfig(source=sample_source, out=out, frame_skip=2, workers=1, progress=False))
-    return out  # 10 train frames
+def shards(shards_skip2):
+    return shards_skip2  # 10 train frames, shared (tests/conftest.py)
 
 
 def cfg(data, out, **kw):
@@ -127,21 +123,21 @@ def test_resume_from_another_working_directory_with_a_relative_path(shards, tmp_
 @pytest.mark.parametrize("method", ["moco", "pixpro", "pri3d"])
 def test_baselines_train_resume_exactly_and_export_torchvision_weights(method, shards, tmp_path):
     """MoCo v2 (its queue is saved and resumed with the model), PixPro and Pri3D (on frame pairs): a run stopped
-    after 2 steps and resumed logs the uninterrupted run's losses; the encoder loads into torchvision's resnet18
+    after a step and resumed logs the uninterrupted run's losses; the encoder loads into torchvision's resnet18
     with only fc.* missing."""
     import torchvision
     from safetensors.torch import load_file
 
-    kw = dict(method=method, queue_size=16, bf16=False, max_steps=3)
+    kw = dict(method=method, queue_size=16, bf16=False, max_steps=2)
     full = train(cfg(shards, tmp_path / "full", **kw))
-    train(cfg(shards, tmp_path / "part", **{**kw, "max_steps": 2}))
+    train(cfg(shards, tmp_path / "part", **{**kw, "max_steps": 1}))
     train(cfg(shards, tmp_path / "part", **kw, resume=True))
     assert [r["loss"] for r in metrics(tmp_path / "part")] == [r["loss"] for r in metrics(tmp_path / "full")]
     assert full["loss"] == pytest.approx(float(metrics(tmp_path / "part")[-1]["loss"]))
     ck = tmp_path / "full" / "checkpoints" / "last"
     state = load_file(str(ck / "model.safetensors"))
     if method == "moco":
-        assert state["queue.keys"].shape == (16, 128) and int(state["queue.ptr"]) == (3 * 4) % 16
+        assert state["queue.keys"].shape == (16, 128) and int(state["queue.ptr"]) == (2 * 4) % 16
         assert "predictor.0.weight" not in state and "propagation.transform.weight" not in state
     elif method == "pri3d":
         assert not any(k.startswith("momentum_") for k in state) and "pixel_projector.0.weight" in state
