@@ -7,6 +7,7 @@
 Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware, resumable (state_dict).
     OnlineObservations(path)   a demos dataset's simulator, observed through the same transform (evaluation)
     demo_trajectories(path, split)   whole demo trajectories (seed, actions): what RL experts replay
+    demo_info(path, split)   the same build's task, control mode, robot, horizon, from its manifest alone
     make_state_env(task, control_mode, steps), check_task(task)   the simulator as RL experts see it
     check_action_size(env, n, where)   a policy's action width against an env's, before any rollout
     location(path_or_url)   one canonical spelling of a folder or URL (what --resume compares)
@@ -20,7 +21,7 @@ _WHERE = {
     "bc_loader": ".bc", "DecodeError": ".decode", "decode_member": ".decode", "FinishViews": ".device",
     "OnlineObservations": ".online", "check_action_size": ".online", "check_task": ".online",
     "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardLoader": ".stream",
-    "DemoTrajectories": ".trajectories", "DemoTrajectory": ".trajectories", "demo_trajectories": ".trajectories",
+    "DemoTrajectories": ".trajectories", "DemoTrajectory": ".trajectories", "demo_trajectories": ".trajectories", "demo_info": ".trajectories",
 }
 
 __all__ = ["DataError", *_WHERE]

@@ -46,17 +46,30 @@ class DemoTrajectories:
         return sum(len(t.actions) for t in self.trajectories)
 
 
-def demo_trajectories(path: str | os.PathLike, split: str = "train") -> DemoTrajectories:
-    """Every trajectory of `split` in OUT/<task> (a local folder or an fsspec URL), actions only (no images are
-    decoded). A build of another kind, an unknown split or a damaged member is a DataError naming the file."""
-    root = ShardRoot(path)
+def _demos_manifest(root: ShardRoot, split: str):
     manifest = root.manifest()
     check_kind(manifest, KIND, root)
     if not manifest.complete:
         raise DprDataError(f"{root}: an unfinished build (rerun the command that made it)")
     if split not in manifest.splits:
         raise DprDataError(f"{root}: no {split!r} split (has {', '.join(manifest.splits) or 'none'})")
-    extra = manifest.model_extra
+    return manifest
+
+
+def demo_info(path: str | os.PathLike, split: str = "train") -> DemoTrajectories:
+    """What demo_trajectories says of a demos build without its trajectories (an empty list): task, control mode,
+    robot, horizon, action width, from the manifest alone (no shard is read)."""
+    extra = _demos_manifest(ShardRoot(path), split).model_extra
+    return DemoTrajectories(task=extra["task"], control_mode=extra["control_mode"], robot=extra.get("robot"),
+                            max_episode_steps=extra.get("max_episode_steps"), action_dim=int(extra["action_dim"]),
+                            split=split)
+
+
+def demo_trajectories(path: str | os.PathLike, split: str = "train") -> DemoTrajectories:
+    """Every trajectory of `split` in OUT/<task> (a local folder or an fsspec URL), actions only (no images are
+    decoded). A build of another kind, an unknown split or a damaged member is a DataError naming the file."""
+    root = ShardRoot(path)
+    manifest = _demos_manifest(root, split)
     steps: dict[int, dict[int, np.ndarray]] = {}
     meta: dict[int, tuple[int | None, bool]] = {}
     for shard in manifest.splits[split].shards:
@@ -76,6 +89,4 @@ def demo_trajectories(path: str | os.PathLike, split: str = "train") -> DemoTraj
         if order != list(range(len(order))):
             raise DprDataError(f"{root}: trajectory {t} of split {split!r} has gaps in its steps")
         trajs.append(DemoTrajectory(t, meta[t][0], np.stack([steps[t][s] for s in order]), meta[t][1]))
-    return DemoTrajectories(task=extra["task"], control_mode=extra["control_mode"], robot=extra.get("robot"),
-                            max_episode_steps=extra.get("max_episode_steps"), action_dim=int(extra["action_dim"]),
-                            split=split, trajectories=trajs)
+    return DemoTrajectories(**{**vars(demo_info(path, split)), "trajectories": trajs})

@@ -16,7 +16,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from dpr_data.loaders import DataError, demo_trajectories
+from dpr_data.loaders import DataError, demo_info, demo_trajectories
 
 from .envs import make_state_env, state_obs
 
@@ -53,8 +53,9 @@ class DemoTransitions:
 
 
 def check_demos(demos: Path, task: str, control_mode: str) -> str:
-    """The demos' control mode, after checking they are of `task` and (if given) `control_mode`."""
-    d = demo_trajectories(demos, "train")
+    """The demos' control mode, after checking they are of `task` and (if given) `control_mode` (from the manifest
+    alone: a run resumed from its cached demos.safetensors needs only the demos' manifest, stats and index)."""
+    d = demo_info(demos, "train")
     if d.task != task:
         raise DataError(f"{demos}: demos of {d.task}, not --task {task}")
     if control_mode and d.control_mode != control_mode:

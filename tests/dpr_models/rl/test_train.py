@@ -86,7 +86,13 @@ def test_rlpd_mixes_demos_and_resumes_its_replay(ms3_demos, tmp_path):
 
 
 def test_kill_mid_run_then_resume_matches_an_uninterrupted_run(ms3_demos, tmp_path):
-    common = ["--task", "PickCube-v1", "--demos", str(ms3_demos), "--workers", "2", "--total-env-steps", "400", *TINY]
+    """...and the resume needs only the demos' manifest, stats and index (their shards are gone by then): a run
+    carried to another machine resumes from its cached demos.safetensors."""
+    import shutil
+
+    demos = tmp_path / "demos" / ms3_demos.name
+    shutil.copytree(ms3_demos, demos)
+    common = ["--task", "PickCube-v1", "--demos", str(demos), "--workers", "2", "--total-env-steps", "400", *TINY]
     full = tmp_path / "full"
     assert main(["dapg", "--out", str(full), *common]) == 0
     killed = tmp_path / "killed"
@@ -99,6 +105,8 @@ def test_kill_mid_run_then_resume_matches_an_uninterrupted_run(ms3_demos, tmp_pa
     os.killpg(proc.pid, signal.SIGKILL)  # the trainer and its env processes, mid-run
     proc.wait()
     assert last.is_symlink() and "000002" <= os.readlink(last) < "000004", "not killed mid-run"
+    for split in ("train", "val", "test"):
+        shutil.rmtree(demos / split, ignore_errors=True)
     assert main(["dapg", "--out", str(killed), *common, "--resume"]) == 0
     a, b = rows(full), rows(killed)
     assert [(x["iteration"], x["env_steps"]) for x in a] == [(x["iteration"], x["env_steps"]) for x in b]
