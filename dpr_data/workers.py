@@ -39,9 +39,10 @@ def worker_pool(workers: int, initializer: Callable | None = None, initargs: tup
     main = threading.current_thread() is threading.main_thread()  # only the main thread may set handlers
     try:
         if main:
-            # SIGINT blocked first, then ignored: the workers inherit the ignored disposition, and a Ctrl-C in this
-            # window stays pending (Linux never discards a blocked signal) instead of being lost, so it is raised
-            # here, as KeyboardInterrupt, once the handler is back and the signal unblocked
+            # SIGINT blocked first, then ignored: the workers inherit the ignored disposition, and a Ctrl-C during
+            # the launch stays pending (Linux queues a blocked signal even while it is ignored) instead of being
+            # lost, so it is raised here, as KeyboardInterrupt, once the handler is back and the signal unblocked.
+            # (Only one landing between these two calls, microseconds apart, is discarded by setting SIG_IGN.)
             signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
             previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:  # every worker starts now (spawn contexts would start them one by one later)

@@ -37,6 +37,7 @@ def main() -> None:
     a = ap.parse_args()
     import torch
 
+    from dpr_data.loaders import DataError
     from dpr_data.scannet.build import build_scannet
     from dpr_data.scannet.config import BuildScanNetConfig
     from dpr_data.scannet.sample import make_sample
@@ -54,10 +55,14 @@ def main() -> None:
     for method in ([] if a.streams_only else a.methods):
         run = a.work / f"run-{method}"
         shutil.rmtree(run, ignore_errors=True)
-        train(PretrainConfig(data=shards, out=run, method=method, batch_size=a.batch_size, epochs=100,
-                             low_resolution=a.resolution, high_resolution=a.resolution, num_workers=a.workers,
-                             augment=a.augment if method != "pri3d" else "loader",  # pairs: made in the loader
-                             max_steps=a.steps, checkpoint_every=10**9, device=a.device, progress=False))
+        try:
+            train(PretrainConfig(data=shards, out=run, method=method, batch_size=a.batch_size, epochs=100,
+                                 low_resolution=a.resolution, high_resolution=a.resolution, num_workers=a.workers,
+                                 augment=a.augment if method != "pri3d" else "loader",  # pairs: made in the loader
+                                 max_steps=a.steps, checkpoint_every=10**9, device=a.device, progress=False))
+        except (ValueError, DataError) as e:  # e.g. pri3d: too few frame pairs for this batch; the others go on
+            print(f"{method}: not measured: {e}", flush=True)
+            continue
         with open(run / "metrics.csv") as f:
             sps = [float(r["samples_per_s"]) for r in csv.DictReader(f)][2:]
         rows.append((method, statistics.median(sps)))

@@ -4,7 +4,7 @@
 #     bash pipelines/gpu_checks.sh        (results in $OUT, or ./gpu_out when OUT is unset)
 # 1. bench_loaders --device cuda: the device halves (PhotometricAugment, DeviceViews with nvjpeg) on the GPU
 #    against the CPU loader, 224 and 112 px;
-# 2. bench_pretrain on cuda (bf16): instance / moco / pixcontrast / pixpro / dpr samples/s at 112 and 224, with augment=device-decode;
+# 2. bench_pretrain on cuda (bf16): instance / moco / pixcontrast / pixpro / dpr (and pri3d on 1 worker) samples/s at 112 and 224, with augment=device-decode;
 # 3. a short dpr pretraining run on cuda through dpr-train's code path, resumed once (bf16, checkpoints);
 # 4. issue 11: 100 motion-planned PickCube-v1 demos, then `dpr-train dapg` on physx_cuda with 1024 GPU envs
 #    (target: >= 90% success on held-out seeds within 10 minutes), then its eval on GPU envs.
@@ -31,7 +31,10 @@ run loaders112 $PY pipelines/bench_loaders.py --device "$DEVICE" --frames 200 --
 fi
 want pretrain && for r in 112 224; do
   run pretrain$r $PY pipelines/bench_pretrain.py --device "$DEVICE" --resolution $r --batch-size 256 --steps 12 \
-    --augment device-decode --workers "$W" --frames 600
+    --augment device-decode --workers "$W" --frames 600 --methods instance moco pixcontrast pixpro dpr
+  # pri3d's pair stream splits 600 anchors over the workers: one worker keeps two 256-pair batches per epoch
+  run pri3d$r $PY pipelines/bench_pretrain.py --device "$DEVICE" --resolution $r --batch-size 256 --steps 12 \
+    --workers 1 --frames 600 --methods instance pri3d
 done
 D=bench_out/pretrain/shards-600
 if want train; then

@@ -40,7 +40,7 @@ from .decode import DecodeError, decode_member
 from .plan import ShardSpan
 from .pretrain import VIEW1, VIEW2, augment_view
 from .root import ShardRoot, check_kind
-from .stream import dist_info, iter_span
+from .stream import MAKE_UP_PASSES, dist_info, iter_span
 
 log = logging.getLogger(__name__)
 MATCH_STRIDE = 4  # correspondences from every 4th pixel of frame a in x and y: ~19K points of a 640x480 frame
@@ -83,19 +83,25 @@ def _intrinsics(root: ShardRoot, frame: Frame) -> tuple[np.ndarray, tuple[int, i
     raise DprDataError(f"{root / frame.shard}: sample {frame.key} not found at position {frame.position}")
 
 
-def _overlaps(K: np.ndarray, size: tuple[int, int], poses: np.ndarray, depths: np.ndarray, grid: int = 8) -> np.ndarray:
-    """(n, n) estimated overlap of frame a (rows) with frame b (columns): geometry.frustum_overlap, batched."""
+def _overlaps(K: np.ndarray, size: tuple[int, int], poses: np.ndarray, depths: np.ndarray, grid: int = 8,
+              block: int = 32) -> np.ndarray:
+    """(n, n) estimated overlap of frame a (rows) with frame b (columns): geometry.frustum_overlap on a coarser
+    grid x grid lattice, batched (`block` rows at a time: memory stays O(block * n), not O(n^2))."""
     w, h = size
     xs, ys = np.meshgrid((np.arange(grid) + 0.5) * w / grid - 0.5, (np.arange(grid) + 0.5) * h / grid - 0.5)
     rays = np.stack([(xs.ravel() - K[0, 2]) / K[0, 0], (ys.ravel() - K[1, 2]) / K[1, 1], np.ones(xs.size)], 1)
     pts = (rays[None] * depths[:, None, None]) @ poses[:, :3, :3].transpose(0, 2, 1) + poses[:, None, :3, 3]  # (n, g, 3)
     R, t = poses[:, :3, :3], poses[:, :3, 3]
-    cam = np.einsum("agk,bkj->abgj", pts, R) - np.einsum("bk,bkj->bj", t, R)[None, :, None, :]  # (a, b, g, 3)
-    z = cam[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = K[0, 0] * cam[..., 0] / z + K[0, 2], K[1, 1] * cam[..., 1] / z + K[1, 2]
-        ok = (z > 1e-6) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
-    return ok.mean(-1)
+    shift = np.einsum("bk,bkj->bj", t, R)[None, :, None, :]
+    out = np.zeros((len(poses), len(poses)))
+    for a0 in range(0, len(poses), block):
+        cam = np.einsum("agk,bkj->abgj", pts[a0:a0 + block], R) - shift  # (block, b, g, 3)
+        z = cam[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u, v = K[0, 0] * cam[..., 0] / z + K[0, 2], K[1, 1] * cam[..., 1] / z + K[1, 2]
+            ok = (z > 1e-6) & (u >= -0.5) & (u < w - 0.5) & (v >= -0.5) & (v < h - 0.5)
+        out[a0:a0 + block] = ok.mean(-1)
+    return out
 
 
 def plan_pairs(root: ShardRoot, split: str, overlap: tuple[float, float] = (0.3, 0.7)) -> PairPlan:
@@ -154,8 +160,11 @@ def epoch_pairs(plan: PairPlan, seed: int, epoch: int) -> list[tuple[int, int]]:
 
 def match_cells(p1: np.ndarray, p2: np.ndarray, geo1, geo2, resolution: int) -> np.ndarray:
     """Pixel matches (frame a, frame b) and each view's (box, flip) -> (N,) view-2 cell for each view-1 cell, -1
-    where none: of the matches whose view-1 position lies in cell i's window (inside both views), the one nearest
-    cell i's centre; its view-2 cell is the one whose window holds its view-2 position."""
+    where none. A point belongs to the cell with the nearest centre (the windows of cells.py, with the strip past
+    the last window given to the last cell, which the encoder's border cells see too). For cell i, of the
+    matches in it (inside both views), the one nearest its centre gives its view-2 cell. Matches are one-to-one:
+    where several view-1 cells land on one view-2 cell only the one whose match lies nearest its own centre keeps
+    it (a repeated key would be a positive and a negative of the same logit in PointInfoNCE)."""
     f = feature_cells(resolution)
     out = np.full(f * f, -1, np.int64)
 
@@ -183,6 +192,10 @@ def match_cells(p1: np.ndarray, p2: np.ndarray, geo1, geo2, resolution: int) -> 
     first = np.ones(len(order), bool)
     first[1:] = c1[order][1:] != c1[order][:-1]
     pick = order[first]
+    pick = pick[np.lexsort((dist[pick], c2[pick]))]  # by view-2 cell, the nearest first
+    keep = np.ones(len(pick), bool)
+    keep[1:] = c2[pick][1:] != c2[pick][:-1]
+    pick = pick[keep]
     out[c1[pick]] = c2[pick]
     return out
 
@@ -214,10 +227,11 @@ class _PairStream(IterableDataset):
             pos = {plan.frames[i].position: i for i in idx}
             span = ShardSpan(shard, min(pos), max(pos) + 1)
             try:
-                for k, (_, members) in enumerate(iter_span(l.root, span)):
+                for k, (key, members) in enumerate(iter_span(l.root, span)):
                     i = pos.get(span.start + k)
                     if i is not None:
-                        got[i] = members
+                        got[i] = members if key == plan.frames[i].key else DecodeError(
+                            f"{l.root / shard}: sample {span.start + k} is {key}, the index says {plan.frames[i].key}")
             except (OSError, EOFError, ValueError) as e:
                 for i in idx:
                     got.setdefault(i, DecodeError(f"unreadable shard {l.root / shard}: {e}"))
@@ -255,32 +269,39 @@ class _PairStream(IterableDataset):
         pairs = l.worker_pairs(self.epoch, w)
         n_batches = len(pairs) // l.batch_size
         skip, done, batch = self.skip[w], 0, []
+        if skip >= n_batches:  # this worker's part of the epoch was all delivered before the resume
+            return
         start = skip * l.batch_size  # pairs of batches already seen are not read again (nor drawn: rng per pair)
-        queue = pairs[start:] + pairs[:start]  # what is lost to damage is made up from the rest of this part
-        i = 0
-        while done + skip < n_batches and i < len(queue):
-            scene = l.plan.frames[queue[i][0]].scene
-            j = i
-            while j < len(queue) and l.plan.frames[queue[j][0]].scene == scene:
-                j += 1
-            chunk = queue[i:j]
-            raw = self._frames({x for p in chunk for x in p})
-            for a, b in chunk:
-                prng = np.random.default_rng([l.seed, self.epoch, a, b])
-                try:
-                    batch.append(self._sample(a, b, raw, prng))
-                except (DecodeError, KeyError, ValueError) as e:
-                    l._skipped(f"pair {l.plan.frames[a].key} / {l.plan.frames[b].key}", e)
-                    continue
-                if len(batch) == l.batch_size:
-                    yield collate_pairs(batch)
-                    done, batch = done + 1, []
-                    if done + skip == n_batches:
-                        return
-            i = j
-        if done + skip < n_batches:
-            raise DecodeError(f"{l.root}: worker {w} made {done + skip} of its {n_batches} pair batches: too many "
-                              "undecodable frames (see the warnings above)")
+        queue = pairs[start:] + pairs[:start]
+        # what is lost to damage is made up from this worker's part again (as the shard stream does): each damaged
+        # pair is counted once, on the first pass; it fails after MAKE_UP_PASSES extra passes. (After damage, a
+        # resumed run's remaining pairs are no longer exactly the uninterrupted run's.)
+        for attempt in range(1 + MAKE_UP_PASSES):
+            i = 0
+            while i < len(queue):
+                scene = l.plan.frames[queue[i][0]].scene
+                j = i
+                while j < len(queue) and l.plan.frames[queue[j][0]].scene == scene:
+                    j += 1
+                chunk = queue[i:j]
+                raw = self._frames({x for p in chunk for x in p})
+                for a, b in chunk:
+                    prng = np.random.default_rng([l.seed, self.epoch, a, b, attempt])
+                    try:
+                        batch.append(self._sample(a, b, raw, prng))
+                    except (DecodeError, KeyError, ValueError) as e:
+                        if attempt == 0:
+                            l._skipped(f"pair {l.plan.frames[a].key} / {l.plan.frames[b].key}", e)
+                        continue
+                    if len(batch) == l.batch_size:
+                        yield collate_pairs(batch)
+                        done, batch = done + 1, []
+                        if done + skip >= n_batches:
+                            return
+                i = j
+        raise DecodeError(f"{l.root}: worker {w} made {done + skip} of its {n_batches} pair batches after "
+                          f"{MAKE_UP_PASSES} extra passes over its pairs: too many undecodable frames (see the "
+                          "warnings above)")
 
 
 def collate_pairs(samples: list[dict]) -> dict:

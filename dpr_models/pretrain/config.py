@@ -64,7 +64,7 @@ class PretrainConfig:
     pri3d_tau: float = 0.4
     """pri3d: PointInfoNCE temperature (PointContrast's and Pri3D's 0.4)."""
     pri3d_matches: int = 4092
-    """pri3d: matched cell pairs per step (a random subset when the batch has more; Pri3D's 4092)."""
+    """pri3d: matched cell pairs per step and rank (a random subset when the rank's batch has more; Pri3D's 4092)."""
     pri3d_overlap: tuple[float, float] = (0.3, 0.7)
     """pri3d: the frame pairs' estimated overlap range (Pri3D's 30%-70%)."""
     low_resolution: int = 112

@@ -125,7 +125,10 @@ def batch_loss(model: PretrainModel, batch: dict, cfg: PretrainConfig, world_siz
 
 def _losses(out: dict, batch: dict, cfg: PretrainConfig, world_size: int) -> dict[str, torch.Tensor]:
     if cfg.method == "pri3d":
-        q, k = matched_features(out["x1"].float(), out["x2"].float(), batch["cell_match"], cfg.pri3d_matches)
+        # the subset of matches is drawn from the run's seed and the batch itself, not the global RNG (which the
+        # DataLoader also draws from), so a resumed run draws the same subsets
+        gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + int((batch["cell_match"].cpu() + 1).sum()))
+        q, k = matched_features(out["x1"].float(), out["x2"].float(), batch["cell_match"], cfg.pri3d_matches, gen)
         loss = point_info_nce(q, k, cfg.pri3d_tau)
         frac = (batch["cell_match"] >= 0).float().mean()
         return {"loss": loss, "loss_pix": loss, "positive_fraction": frac}

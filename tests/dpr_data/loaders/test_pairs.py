@@ -44,13 +44,20 @@ def test_match_cells_follow_the_crops_and_flips():
     flipped = match_cells(p, p, (box, False), (box, True), 64)
     # view 2 is the mirror image: cell (r, c) of view 1 (centre u = 32 c + 0.5) shows view-2 position 64 - u,
     # which lies in the window of cell round((63.5 - 32 c - 0.5) / 32)
+    # which lies in the window of cell round((63.5 - 32 c - 0.5) / 32): both columns land in view-2 column 1
+    # (the cells are not symmetric about the middle), which goes to one of them only (one-to-one)
     for r in range(2):
+        got = [flipped[r * 2 + c] for c in range(2)]
         for c in range(2):
             want = int(np.clip(np.floor((64 - (32 * c + 0.5) - 0.5) / 32 + 0.5), 0, 1))
-            assert flipped[r * 2 + c] == r * 2 + want
+            assert got[c] in (-1, r * 2 + want)
+        assert sorted(got) == [-1, r * 2 + 1]
     shifted = match_cells(p, p + [32 * 128 / 64, 0], (box, False), (box, False), 64)  # one view cell to the right
-    # cell 1's centre lands outside view 2; the matches nearest it that stay inside are in view 2's cell 1
-    assert shifted[0] == 1 and shifted[2] == 3 and shifted[1] == 1
+    # cell 1's centre lands outside view 2; the matches of cell 1 that stay inside are in view 2's cell 1 too, which
+    # cell 0 holds by a nearer match: one-to-one, so cell 1 has none
+    assert shifted[0] == 1 and shifted[2] == 3 and shifted[1] == -1 and shifted[3] == -1
+    uniq = [c for c in shifted if c >= 0]
+    assert len(uniq) == len(set(uniq))
 
 
 def test_ranks_split_the_pairs_and_a_resumed_loader_continues_exactly(shards):
