@@ -10,9 +10,11 @@ from __future__ import annotations
 import numpy as np
 
 
-def backproject(depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W) depth -> (pixels (M, 2) float x, y of the valid pixels, points (M, 3) world coordinates)."""
-    ys, xs = np.nonzero(depth > 0)
+def backproject(depth: np.ndarray, K: np.ndarray, T: np.ndarray, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) depth -> (pixels (M, 2) float x, y of the valid pixels, points (M, 3) world coordinates); with
+    `stride` s, only the pixels whose x and y are multiples of s."""
+    ys, xs = np.nonzero(depth[::stride, ::stride] > 0)
+    ys, xs = ys * stride, xs * stride
     z = depth[ys, xs].astype(np.float64)
     K = np.asarray(K, np.float64)
     cam = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], 1)
@@ -33,8 +35,9 @@ def project(points: np.ndarray, K: np.ndarray, T: np.ndarray) -> tuple[np.ndarra
 
 
 def correspondences(depth1: np.ndarray, K1: np.ndarray, T1: np.ndarray, depth2: np.ndarray, K2: np.ndarray,
-                    T2: np.ndarray, max_depth_error: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel matches between two frames of one scene: (pixels1 (M, 2), pixels2 (M, 2)) float (x, y).
+                    T2: np.ndarray, max_depth_error: float = 0.05, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel matches between two frames of one scene: (pixels1 (M, 2), pixels2 (M, 2)) float (x, y); with
+    `stride` s, from frame 1's pixels whose x and y are multiples of s only.
 
     Every valid-depth pixel of frame 1 is back-projected and projected into frame 2; it is kept when it lands in
     front of camera 2, inside frame 2 (on a pixel's area: -0.5 <= x < W - 0.5), the (up to) four pixels of frame 2 around
@@ -43,7 +46,7 @@ def correspondences(depth1: np.ndarray, K1: np.ndarray, T1: np.ndarray, depth2: 
     on a depth edge (the interpolation mixes both sides) and surfaces that moved are left out. pixels2 is where the point projects (sub-pixel), not the nearest pixel."""
     if depth1.ndim != 2 or depth2.ndim != 2:
         raise ValueError(f"depths must be (H, W), got {depth1.shape} and {depth2.shape}")
-    px1, world = backproject(depth1, K1, T1)
+    px1, world = backproject(depth1, K1, T1, stride)
     px2, z = project(world, K2, T2)
     h, w = depth2.shape
     with np.errstate(invalid="ignore"):

@@ -7,7 +7,8 @@
 Source: build-scannet shards of a make-sample source. Each method trains --steps steps at a fixed
 resolution (the first two are warm-up and not counted); samples/s is the median over the rest. Then the two
 streams alone, in this process (one core, no workers): the frame-pair stream (pri3d's: two frames decoded, their
-correspondences, two views) against the single-frame two-view stream, samples/s over --stream-batches batches.
+correspondences, two views) against the single-frame two-view stream, a batch of each in turns, samples/s the
+median over --stream-batches rounds.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("bench_out/pretrain"))
     ap.add_argument("--methods", nargs="+", default=["instance", "moco", "pixcontrast", "pixpro", "pri3d", "dpr"],
                     help="the first is the baseline of the ratios")
-    ap.add_argument("--stream-batches", type=int, default=8)
+    ap.add_argument("--stream-batches", type=int, default=12)
     ap.add_argument("--streams-only", action="store_true", help="only the loader comparison")
     a = ap.parse_args()
     import torch
@@ -73,27 +74,39 @@ def main() -> None:
 
 
 def streams(a, shards: Path) -> None:
+    """The two streams batch by batch in turns (one of each per round, so a load on the machine falls on both),
+    samples/s the median over --stream-batches rounds after a warm-up batch of each."""
     import time
 
     from dpr_data.loaders import pair_loader, pretrain_loader
 
-    rates = {}
-    for name, make in (("single-frame", pretrain_loader), ("frame-pair", pair_loader)):
-        loader = make(shards, "train", batch_size=a.batch_size, resolution=a.resolution, seed=0, num_workers=0,
-                      normalize=False)
-        it = iter(loader)
-        next(it)  # warm-up
-        t, n = time.perf_counter(), 0
-        for _ in range(a.stream_batches):
-            try:
-                n += len(next(it)["view1"])
-            except StopIteration:
-                it = iter(loader)
-        rates[name] = n / (time.perf_counter() - t)
-    print(f"\nstreams at {a.resolution} px, batch {a.batch_size}, one core (no workers)")
+    kw = dict(batch_size=a.batch_size, resolution=a.resolution, seed=0, num_workers=0, normalize=False)
+    # no shuffle buffer (the pair stream has none): its filling would put a whole buffer's decoding into one batch
+    loaders = {"single-frame": pretrain_loader(shards, "train", shuffle_buffer=1, **kw),
+               "frame-pair": pair_loader(shards, "train", **kw)}
+    its = {name: iter(loader) for name, loader in loaders.items()}
+    rates: dict[str, list[float]] = {name: [] for name in loaders}
+
+    def batch(name: str) -> int:
+        try:
+            return len(next(its[name])["view1"])
+        except StopIteration:  # the next epoch
+            its[name] = iter(loaders[name])
+            return len(next(its[name])["view1"])
+
+    for name in loaders:
+        batch(name)  # warm-up
+    for _ in range(a.stream_batches):
+        for name in loaders:
+            t = time.perf_counter()
+            n = batch(name)
+            rates[name].append(n / (time.perf_counter() - t))
+    med = {name: statistics.median(r) for name, r in rates.items()}
+    print(f"\nstreams at {a.resolution} px, batch {a.batch_size}, one core (no workers), median of "
+          f"{a.stream_batches} rounds")
     print(f"{'stream':<14}{'samples/s':>11}{'vs single-frame':>18}")
-    for name, r in rates.items():
-        print(f"{name:<14}{r:>11.1f}{r / rates['single-frame']:>17.2f}x")
+    for name, r in med.items():
+        print(f"{name:<14}{r:>11.1f}{r / med['single-frame']:>17.2f}x")
 
 
 def print_methods(a, rows: list, device: str, threads: int) -> None:

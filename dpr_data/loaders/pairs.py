@@ -44,6 +44,7 @@ from .stream import MAKE_UP_PASSES, dist_info, iter_span
 
 log = logging.getLogger(__name__)
 MATCH_STRIDE = 4  # correspondences from every 4th pixel of frame a in x and y: ~19K points of a 640x480 frame
+DECODED_BYTES = 256 << 20  # decoded frames a worker keeps for one scene's pairs (1.5 MB each at 640x480: ~170)
 
 
 @dataclass(frozen=True)
@@ -200,6 +201,41 @@ def match_cells(p1: np.ndarray, p2: np.ndarray, geo1, geo2, resolution: int) -> 
     return out
 
 
+class _Decoded:
+    """The decoded frames of one scene's pairs: a frame is decoded once while it has pairs still to come (a frame is
+    in two pairs on average: as an anchor and as a partner), dropped after its last, and at most DECODED_BYTES
+    are kept (the least recently used goes first). Decoding is deterministic, so what is kept never changes a
+    sample."""
+
+    def __init__(self, pairs: list[tuple[int, int]]):
+        self.uses: dict[int, int] = {}
+        for p in pairs:
+            for i in p:
+                self.uses[i] = self.uses.get(i, 0) + 1
+        self.kept: dict[int, tuple] = {}  # insertion order = recency
+        self.bytes = 0
+
+    @staticmethod
+    def _size(frame: tuple) -> int:
+        return sum(getattr(x, "nbytes", 0) for x in frame)
+
+    def get(self, i: int, raw: dict, decode) -> tuple:
+        self.uses[i] -= 1
+        if isinstance(raw[i], Exception):
+            raise raw[i]
+        got = self.kept.pop(i, None)
+        if got is None:
+            got = decode(raw[i])  # a DecodeError propagates and nothing is kept
+        else:
+            self.bytes -= self._size(got)
+        if self.uses[i] > 0:
+            self.kept[i] = got
+            self.bytes += self._size(got)
+            while self.bytes > DECODED_BYTES:
+                self.bytes -= self._size(self.kept.pop(next(iter(self.kept))))
+        return got
+
+
 class _PairStream(IterableDataset):
     def __init__(self, loader: PairLoader, epoch: int, skip: list[int], offset: int):
         super().__init__()
@@ -239,20 +275,15 @@ class _PairStream(IterableDataset):
             got.setdefault(i, DecodeError(f"not found in {l.root / plan.frames[i].shard}"))
         return got
 
-    def _sample(self, a: int, b: int, raw: dict, rng: np.random.Generator) -> dict:
+    def _sample(self, a: int, b: int, raw: dict, decoded: _Decoded, rng: np.random.Generator) -> dict:
         l = self.l
-        for i in (a, b):
-            if isinstance(raw[i], Exception):
-                raise raw[i]
-        (rgb1, d1, m1), (rgb2, d2, m2) = self._decode(raw[a]), self._decode(raw[b])
+        (rgb1, d1, m1), (rgb2, d2, m2) = decoded.get(a, raw, self._decode), decoded.get(b, raw, self._decode)
         u1, u2 = float(m1.get("depth_unit", 0.001)), float(m2.get("depth_unit", 0.001))
-        dm1, dm2 = d1.astype(np.float32) * u1, d2.astype(np.float32) * u2
         s = MATCH_STRIDE
-        sub = np.zeros_like(dm1)
-        sub[::s, ::s] = dm1[::s, ::s]
+        dm1, dm2 = d1.astype(np.float32) * np.float32(u1), d2.astype(np.float32) * np.float32(u2)  # metres
         K1, K2 = (np.asarray(m["intrinsics"], np.float64) for m in (m1, m2))
         T1, T2 = (np.asarray(m["camera_to_world"], np.float64).reshape(4, 4) for m in (m1, m2))
-        p1, p2 = correspondences(sub, K1, T1, dm2, K2, T2, l.max_depth_error)
+        p1, p2 = correspondences(dm1, K1, T1, dm2, K2, T2, l.max_depth_error, stride=s)
         geo1, geo2 = [], []
         v1 = augment_view(rgb1, None, VIEW1, l.resolution, rng, l.scale, normalize=l.normalize, geometry=geo1)
         v2 = augment_view(rgb2, None, VIEW2, l.resolution, rng, l.scale, normalize=l.normalize, geometry=geo2)
@@ -285,10 +316,11 @@ class _PairStream(IterableDataset):
                     j += 1
                 chunk = queue[i:j]
                 raw = self._frames({x for p in chunk for x in p})
+                decoded = _Decoded(chunk)
                 for a, b in chunk:
                     prng = np.random.default_rng([l.seed, self.epoch, a, b, attempt])
                     try:
-                        batch.append(self._sample(a, b, raw, prng))
+                        batch.append(self._sample(a, b, raw, decoded, prng))
                     except (DecodeError, KeyError, ValueError) as e:
                         if attempt == 0:
                             l._skipped(f"pair {l.plan.frames[a].key} / {l.plan.frames[b].key}", e)

@@ -53,6 +53,15 @@ def test_identical_frames_match_every_valid_pixel_to_itself():
     p1, p2 = correspondences(d, K, T1, d, K, T1)
     assert len(p1) == (d > 0).sum()
     np.testing.assert_allclose(p2, p1, atol=1e-9)
+    # stride 3: the matches of the pixels whose x and y are multiples of 3, the same as those of a frame that
+    # has depth there only
+    q1, q2 = correspondences(d, K, T1, render(T2), K, T2, stride=3)
+    only = np.zeros_like(d)
+    only[::3, ::3] = d[::3, ::3]
+    r1, r2 = correspondences(only, K, T1, render(T2), K, T2)
+    assert len(q1) > 100 and (q1 % 3 == 0).all()
+    np.testing.assert_array_equal(q1, r1)
+    np.testing.assert_array_equal(q2, r2)
 
 
 def reprojection_errors(p1, p2):

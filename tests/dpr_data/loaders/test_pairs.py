@@ -101,3 +101,54 @@ def test_bad_input_is_one_line_or_skipped_and_named(shards, tmp_path, caplog):
     pq.write_table(pa.Table.from_pylist(rows).drop(["camera_to_world"]), one / "index.parquet")
     with pytest.raises(DprDataError, match="has no camera_to_world column"):
         pair_loader(one, "train", batch_size=2)
+
+
+def test_batched_overlap_estimates_equal_frustum_overlap():
+    """What planning uses (_overlaps: every pair of a scene at once, in row blocks) against the one-pair
+    estimate of geometry.frustum_overlap, on poses looking around a room (overlaps from none to whole)."""
+    from dpr_data.geometry import frustum_overlap
+    from dpr_data.loaders.pairs import _overlaps
+
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    poses = []
+    for yaw in np.linspace(0, 2 * np.pi, 7, endpoint=False):  # 60 degrees apart: neighbours overlap partly
+        c, s = np.cos(yaw), np.sin(yaw)
+        T = np.eye(4)
+        T[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+        T[:3, 3] = [0.3 * c, 0.1, 0.2 * s]
+        poses.append(T)
+    poses.append(poses[0] @ np.diag([1.0, 1, 1, 1]))  # the same pose twice: overlap 1
+    poses, depths = np.array(poses), np.linspace(1.0, 3.0, len(poses))
+    got = _overlaps(K, (320, 240), poses, depths, grid=8, block=3)  # blocks smaller than n, uneven
+    want = np.array([[frustum_overlap(K, poses[a], (320, 240), depths[a], K, poses[b], (320, 240), grid=8)
+                      for b in range(len(poses))] for a in range(len(poses))])
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    assert got[0, -1] == 1 and got[0, 3] == 0 and 0 < got[0, 1] < 1  # the range the test is meant to span
+
+
+def test_a_scenes_frames_are_decoded_once_and_dropped_after_their_last_pair(monkeypatch):
+    from dpr_data.loaders import pairs as mod
+    from dpr_data.loaders.decode import DecodeError
+
+    calls = []
+
+    def decode(members):
+        calls.append(members)
+        return (members, np.zeros(10, np.uint8))  # 10 bytes a frame
+
+    pairs = [(0, 1), (1, 2), (0, 2), (3, 0)]
+    raw = {0: "a", 1: "b", 2: "c", 3: DecodeError("damaged")}
+    d = mod._Decoded(pairs)
+    for a, b in pairs[:3]:
+        assert d.get(a, raw, decode)[0] == raw[a] and d.get(b, raw, decode)[0] == raw[b]
+    with pytest.raises(DecodeError, match="damaged"):
+        d.get(3, raw, decode)
+    assert d.get(0, raw, decode)[0] == "a"
+    assert calls == ["a", "b", "c"] and d.kept == {}  # each once; nothing kept after its last use
+    monkeypatch.setattr(mod, "DECODED_BYTES", 15)  # room for one frame
+    calls.clear()
+    d = mod._Decoded(pairs[:3])
+    for a, b in pairs[:3]:
+        d.get(a, raw, decode), d.get(b, raw, decode)
+        assert len(d.kept) <= 1 and d.bytes == 10 * len(d.kept)
+    assert calls == ["a", "b", "c", "a"]  # the cap: frame 0 went first (least recently used) and is decoded again

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from dpr_data.loaders.pretrain import ViewAugment, augment_view, pool_depth, pretrain_loader
+from dpr_data.loaders.pretrain import DepthPooler, ViewAugment, augment_view, pool_depth, pretrain_loader
 from dpr_data.scannet.build import build_scannet
 from dpr_data.scannet.config import BuildScanNetConfig
 
@@ -189,6 +189,10 @@ def test_depth_pooling_on_the_device_equals_pool_depth_for_any_box_and_flip():
             ref, ref_ok = pool_depth(np.ascontiguousarray(crop[:, ::-1] if fl else crop), r)
             np.testing.assert_allclose(pooled[i, 0].numpy(), ref, rtol=1e-6)
             assert (ok[i, 0].numpy() == ref_ok).all()
+            # the CPU loader's path: one pooler over the whole frame, the box and the flip given to pool()
+            cpu, cpu_ok = DepthPooler(depth[i]).pool(tuple(int(v) for v in (x0, y0, cw, ch)), bool(fl), r)
+            np.testing.assert_allclose(cpu, pooled[i, 0].numpy(), rtol=1e-6)
+            assert (cpu_ok == ok[i, 0].numpy()).all()
         assert not ok[1, 0].all()
 
 
