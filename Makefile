@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	bash tools/install-system-packages.sh
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev]'
+	$(BIN)/python -m pip install -q -e '.[dev,ray]'
 	@# exactly one OpenCV distribution (an older setup may have the headless one beside opencv-python)
 	if $(BIN)/python -m pip show -q opencv-python-headless 2>/dev/null; then \
 	  $(BIN)/python -m pip uninstall -y -q opencv-python-headless && \

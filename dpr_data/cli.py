@@ -13,19 +13,17 @@
 
 from __future__ import annotations
 
-import logging
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Union
 
-import tyro
 from tyro.conf import Positional, subcommand
 
+from .command import cli_main, error_line
 from .errors import ConfigError, DprDataError
 from .loaders.doctor import BenchLoader
-from .maniskill.collect import CollectDemosConfig
-from .maniskill.convert import ConvertDemosConfig
+from .maniskill.config import CollectDemosConfig, ConvertDemosConfig
 from .scannet.config import BuildScanNetConfig
 
 
@@ -101,7 +99,7 @@ Command = Union[
 
 
 def _err(msg: str) -> None:
-    print(f"dpr-data: error: {msg}", file=sys.stderr)
+    error_line("dpr-data", msg)
 
 
 def run(cmd) -> int:
@@ -184,16 +182,8 @@ def run(cmd) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.WARNING, format="dpr-data: %(message)s")
-    try:
-        cmd = tyro.cli(Command, prog="dpr-data", args=argv)
-        return run(cmd)
-    except DprDataError as e:
-        _err(str(e))
-        return 1
-    except KeyboardInterrupt:
-        _err("interrupted; rerun the same command to resume")
-        return 130
+    return cli_main("dpr-data", Command, run, argv=argv, errors=(DprDataError,),
+                    interrupted="rerun the same command to resume")
 
 
 if __name__ == "__main__":

@@ -10,18 +10,17 @@
 from __future__ import annotations
 
 import json
-import logging
 import sys
 from pathlib import Path
 from typing import Annotated, Union
 
-import tyro
 from tyro.conf import subcommand
 
+from dpr_data.command import cli_main
 from dpr_data.loaders import DataError
 
 from .bc.config import BCConfig, EvalConfig
-from .gradcam import GradcamConfig
+from .gradcam_config import GradcamConfig
 from .pretrain.config import PretrainConfig
 from .rl.config import RLConfig
 
@@ -101,15 +100,8 @@ def is_rl_run(path: Path) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.WARNING, format="dpr-train: %(message)s")
-    try:
-        return run(tyro.cli(Command, prog="dpr-train", args=argv))
-    except (ValueError, OSError, DataError) as e:
-        print(f"dpr-train: error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("dpr-train: interrupted; rerun with --resume to continue", file=sys.stderr)
-        return 130
+    return cli_main("dpr-train", Command, run, argv=argv, errors=(ValueError, OSError, DataError),
+                    interrupted="rerun with --resume to continue")
 
 
 if __name__ == "__main__":

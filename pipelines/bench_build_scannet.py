@@ -33,7 +33,7 @@ import psutil
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-
+from tables import print_table  # noqa: E402
 
 # --- the approaches (each runs in a child process: `--run NAME`) -------------------------------------
 
@@ -173,10 +173,10 @@ def main() -> None:
         rows.append(r)
 
     ours = rows[0]["fps_per_core"]
-    print(f"\n{'approach':<52}{'frames':>7}{'s':>8}{'frames/s':>10}{'per core':>10}{'dpr/this':>10}{'peak RSS':>11}")
-    for r in rows:
-        print(f"{r['approach']:<52}{r['frames']:>7}{r['seconds']:>8.1f}{r['fps']:>10.1f}{r['fps_per_core']:>10.1f}"
-              f"{ours / r['fps_per_core']:>9.2f}x{r['peak_rss_mb']:>8.0f} MB")
+    print()
+    print_table(["approach", "frames", "s", "frames/s", "per core", "dpr/this", "peak RSS"],
+                [[r["approach"], f"{r['frames']}", f"{r['seconds']:.1f}", f"{r['fps']:.1f}", f"{r['fps_per_core']:.1f}",
+                  f"{ours / r['fps_per_core']:.2f}x", f"{r['peak_rss_mb']:.0f} MB"] for r in rows])
     (a.work / "bench_build_scannet.json").write_text(json.dumps(rows, indent=1))
 
 

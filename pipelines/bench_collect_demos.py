@@ -24,6 +24,9 @@ from pathlib import Path
 
 import h5py
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tables import print_table  # noqa: E402
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -80,10 +83,9 @@ def main() -> None:
                      "per_core": steps / seconds / cores})
     base = rows[0]["per_core"]
     print(f"{a.task}, {a.trajectories} trajectories, two 128x128 cameras, {len(os.sched_getaffinity(0))} cores")
-    print(f"{'approach':<60}{'steps':>7}{'s':>8}{'steps/s':>9}{'per core':>10}{'vs ManiSkill':>14}")
-    for r in rows:
-        print(f"{r['approach']:<60}{r['steps']:>7}{r['seconds']:>8.1f}{r['steps_per_s']:>9.2f}{r['per_core']:>10.2f}"
-              f"{r['per_core'] / base:>13.2f}x")
+    print_table(["approach", "steps", "s", "steps/s", "per core", "vs ManiSkill"],
+                [[r["approach"], f"{r['steps']}", f"{r['seconds']:.1f}", f"{r['steps_per_s']:.2f}", f"{r['per_core']:.2f}",
+                  f"{r['per_core'] / base:.2f}x"] for r in rows])
     (a.work / "bench_collect_demos.json").write_text(json.dumps(rows, indent=1))
 
 

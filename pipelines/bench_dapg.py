@@ -20,6 +20,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tables import print_table  # noqa: E402
+
 TARGET = 0.9
 
 
@@ -85,13 +88,12 @@ def main() -> None:
     for algo, run in runs.items():
         rows.append(summary(names.get(algo, algo), curve(run)))
     print(f"\n{a.task}, success rate on held-out seeds (target {TARGET:.0%})")
-    print("| approach | evals | best | env steps at best | hours at best | env steps to target | env steps run | hours run |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
-    for r in rows:
-        print(f"| {r['approach']} | {r['evals']} | {fmt(r.get('best'), '.0%')} | {fmt(r.get('best_steps'), ',')} | "
-              f"{fmt(r.get('best_hours'), '.2f')} | {fmt(r.get('target_steps'), ',') if r.get('evals') else '-'} | "
-              f"{fmt(r.get('last_steps'), ',')} | {fmt(r.get('last_hours'), '.2f')} |")
+    print_table(["approach", "evals", "best", "env steps at best", "hours at best", "env steps to target",
+                 "env steps run", "hours run"],
+                [[r["approach"], str(r["evals"]), fmt(r.get("best"), ".0%"), fmt(r.get("best_steps"), ","),
+                  fmt(r.get("best_hours"), ".2f"), fmt(r.get("target_steps"), ",") if r.get("evals") else "-",
+                  fmt(r.get("last_steps"), ","), fmt(r.get("last_hours"), ".2f")] for r in rows], markdown=True)
     import matplotlib
 
     matplotlib.use("Agg")

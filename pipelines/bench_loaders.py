@@ -22,6 +22,9 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tables import print_table  # noqa: E402
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -49,7 +52,7 @@ def shard_urls(out: Path) -> list[str]:
 def floor(out: Path, n: int) -> float:
     import cv2
 
-    from dpr_data.loaders.decode import decode_member
+    from dpr_data.shards.decode import decode_member
     from dpr_data.shards.writer import iter_tar_samples
 
     cv2.setNumThreads(1)
@@ -152,9 +155,8 @@ def main() -> None:
     }
     base = rows["dpr"][1]
     print(f"{n} samples of 320x240, two {r}px views each, batch {b}")
-    print(f"{'pipeline':<62}{'samples/s':>11}{'dpr / this':>12}")
-    for name, sps in rows.values():
-        print(f"{name:<62}{sps:>11.1f}{base / sps:>11.2f}x")
+    print_table(["pipeline", "samples/s", "dpr / this"], [[name, f"{sps:.1f}", f"{base / sps:.2f}x"]
+                                                          for name, sps in rows.values()])
     pct = {k: f"{100 * v[1] / rows['floor'][1]:.0f}%" for k, v in rows.items()}
     print(f"of the decode floor: dpr {pct['dpr']}, uint8 views {pct['u8']}, augment=device {pct['dev']}, "
           f"augment=device-decode {pct['dd']} (their device halves then run batched on the GPU); "

@@ -17,7 +17,11 @@ import argparse
 import csv
 import shutil
 import statistics
+import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tables import print_table  # noqa: E402
 
 
 def main() -> None:
@@ -104,17 +108,14 @@ def streams(a, shards: Path) -> None:
     med = {name: statistics.median(r) for name, r in rates.items()}
     print(f"\nstreams at {a.resolution} px, batch {a.batch_size}, one core (no workers), median of "
           f"{a.stream_batches} rounds")
-    print(f"{'stream':<14}{'samples/s':>11}{'vs single-frame':>18}")
-    for name, r in med.items():
-        print(f"{name:<14}{r:>11.1f}{r / med['single-frame']:>17.2f}x")
+    print_table(["stream", "samples/s", "vs single-frame"],
+                [[name, f"{r:.1f}", f"{r / med['single-frame']:.2f}x"] for name, r in med.items()])
 
 
 def print_methods(a, rows: list, device: str, threads: int) -> None:
     print(f"pretraining at {a.resolution} px, batch {a.batch_size}, on {device} ({threads} threads), "
           f"augment={a.augment}, {a.workers} workers")
-    print(f"{'method':<12}{'samples/s':>11}{'vs ' + rows[0][0]:>15}")
-    for m, s in rows:
-        print(f"{m:<12}{s:>11.1f}{s / rows[0][1]:>14.2f}x")
+    print_table(["method", "samples/s", f"vs {rows[0][0]}"], [[m, f"{s:.1f}", f"{s / rows[0][1]:.2f}x"] for m, s in rows])
 
 
 if __name__ == "__main__":

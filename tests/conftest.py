@@ -90,6 +90,38 @@ def ms3_demos(tmp_path_factory) -> Path:
     return _converted(MS3_FILE, tmp_path_factory)
 
 
+@pytest.fixture(scope="session")
+def pickcube(tmp_path_factory):
+    """3 motion-planned PickCube-v1 trajectories, collected with one local worker: (task folder, manifest)."""
+    from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
+
+    out = tmp_path_factory.mktemp("collect")
+    m = collect_demos(CollectDemosConfig(task="PickCube-v1", out=out, num_trajectories=3, workers=1, progress=False))
+    return out / "PickCube-v1", m
+
+
+@pytest.fixture(scope="session")
+def ray_local():
+    """A local 2-CPU Ray for the tests of the Ray engine (the builders use it as the caller's session)."""
+    import logging
+
+    import ray
+
+    # Ray runs its workers at niceness 15; at 0 they keep pace with the local engine's on a machine shared with
+    # other jobs (the tests compare bytes, not speed)
+    os.environ.setdefault("RAY_worker_niceness", "0")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
+    yield ray
+    ray.shutdown()
+
+
+def tree_bytes(out: Path) -> dict[str, bytes]:
+    """Every file an output folder holds, by relative path (an --overwrite in progress, OUT/.overwrite/, aside):
+    two outputs compared byte for byte."""
+    return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
+            if p.is_file() and not p.relative_to(out).as_posix().startswith(".overwrite/")}
+
+
 def interruptible(cmd, **kw):
     """subprocess.Popen of `cmd` in a new process group with SIGINT at its default (a background job, as the test
     run may be, inherits SIGINT ignored: Ctrl-C would then do nothing), stderr captured as text."""

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from ..loaders.decode import DecodeError, decode_member
+from ..shards.decode import DecodeError, decode_member
 from ..shards.index import read_index
 from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, Manifest
 from ..shards.verify import sha256_file
@@ -157,11 +157,11 @@ def _config_class(kind: str, config: dict):
 
         return "build-scannet", BuildScanNetConfig
     if kind == DEMOS_KIND and "task" in config:
-        from ..maniskill.collect import CollectDemosConfig
+        from ..maniskill.config import CollectDemosConfig
 
         return "collect-demos", CollectDemosConfig
     if kind == DEMOS_KIND and "file" in config:
-        from ..maniskill.convert import ConvertDemosConfig
+        from ..maniskill.config import ConvertDemosConfig
 
         return "convert-demos", ConvertDemosConfig
     return None, None

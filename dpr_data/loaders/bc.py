@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import torch
 
-from .decode import DecodeError, decode_member
+from ..shards.decode import DecodeError, decode_member
 from .pretrain import MEAN, STD
 from .root import ShardRoot
 from .stream import ShardLoader

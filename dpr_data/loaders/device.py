@@ -23,9 +23,9 @@ import torch
 from torchvision.io import ImageReadMode, decode_jpeg
 from torchvision.ops import roi_align
 
+from ..shards.decode import DecodeError
 from .augment import PhotometricAugment, imagenet_normalize, photometric
 from .cells import cell_windows
-from .decode import DecodeError
 
 log = logging.getLogger(__name__)
 

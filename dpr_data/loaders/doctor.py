@@ -20,7 +20,7 @@ import numpy as np
 import psutil
 from tyro.conf import Positional
 
-from .decode import DecodeError, decode_member
+from ..shards.decode import DecodeError, decode_member
 
 log = logging.getLogger(__name__)
 

@@ -35,8 +35,8 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..errors import DprDataError
 from ..geometry import correspondences
+from ..shards.decode import DecodeError, decode_member
 from .cells import ENCODER_STRIDE, feature_cells
-from .decode import DecodeError, decode_member
 from .plan import ShardSpan
 from .pretrain import VIEW1, VIEW2, augment_view
 from .root import ShardRoot, check_kind

@@ -28,8 +28,8 @@ import cv2
 import numpy as np
 import torch
 
+from ..shards.decode import DecodeError, decode_member
 from .cells import feature_cells, window_edges
-from .decode import DecodeError, decode_member
 from .stream import ShardLoader
 
 MEAN = np.array([0.485, 0.456, 0.406], np.float32)

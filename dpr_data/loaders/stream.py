@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from .decode import DecodeError
+from ..shards.decode import DecodeError
 from .plan import ShardSpan, plan_worker, samples_per_rank
 from .root import ShardRoot, check_kind
 

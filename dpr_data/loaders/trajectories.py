@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import DprDataError
-from .decode import DecodeError, decode_member
+from ..shards.decode import DecodeError, decode_member
 from .plan import ShardSpan
 from .root import ShardRoot, check_kind
 from .stream import iter_span

@@ -13,95 +13,19 @@ import logging
 import os
 import shutil
 from concurrent.futures import FIRST_COMPLETED, wait
-from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 from tqdm import tqdm
 
+from ..engines import UnitLost, engine_session, task_pool
 from ..errors import ConfigError, DprDataError
 from ..shards.manifest import Manifest, write_json_atomic, write_manifest
 from ..shards.output_dir import begin_output, commit_output
-from ..workers import worker_pool
+from .config import CollectDemosConfig
 from .output import KIND, STAGING, StagedTrajectory, clear_task_output, stage_trajectory, write_task_output
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class CollectDemosConfig:
-    """Collect expert demonstrations of a ManiSkill 3 task into BC shards (two RGB views, named proprio groups)."""
-
-    task: str
-    """ManiSkill 3 task id, e.g. PickCube-v1, StackCube-v1."""
-    out: Path
-    """Output folder; the task's shards go to OUT/<task>/."""
-    expert: str = "motion-planning"
-    """motion-planning (ManiSkill's own Panda solutions), policy:PATH (a dpr-train bc run or checkpoint), dapg:RUN or
-    rlpd:RUN (a dpr-train dapg state expert), or any NAME:PATH registered under the dpr.experts entry points; a
-    saved policy is rolled out in the recording env (see experts/policy.py)."""
-    num_trajectories: int = 10
-    """Successful trajectories to keep."""
-    control_mode: str = "pd_ee_delta_pose"
-    """Control mode of the recorded actions (the planner acts in pd_joint_pos; converted as ManiSkill's replay tool does)."""
-    image_size: int = 128
-    """Side of the square camera images."""
-    depth: bool = False
-    """Also record each camera's depth (uint16 mm)."""
-    shader: Literal["minimal", "default", "rt", "rt-med", "rt-fast"] = "minimal"
-    """SAPIEN shader pack of the cameras: minimal (ManiSkill's default for sensors, fastest), default, or the ray
-    tracers (rt*: a GPU renderer's job)."""
-    max_episode_steps: int = 300
-    """Episode limit for the rollouts (motion-planned demos run past the tasks' 50-step default)."""
-    seed: int = 0
-    """Seeds the attempts' episode seeds and the 8/1/1 split."""
-    max_attempts: int = 0
-    """Give up after this many attempts (0: 2 * N + 10 for the planner, 3 * N for a saved policy)."""
-    workers: int = 1
-    """Env processes (ManiSkill on CPU runs one env per process)."""
-    shard_max_samples: int = 2000
-    """At most this many steps per shard."""
-    shard_max_bytes: int = 256 * 2**20
-    """At most this many bytes per shard."""
-    overwrite: bool = False
-    """Replace an output built with other options."""
-    progress: bool = True
-    """Show a progress bar (trajectories/s, success rate)."""
-
-    def __post_init__(self) -> None:
-        if self.expert != "motion-planning":
-            from .experts.policy import expert_names
-
-            name, sep, path = self.expert.partition(":")
-            if not sep or not path or name not in expert_names():
-                raise ConfigError(f"--expert {self.expert!r}: choose motion-planning or NAME:PATH with NAME one of "
-                                  f"{', '.join(expert_names()) or '(none registered: reinstall dpr)'}")
-        for name in ("num_trajectories", "image_size", "max_episode_steps", "workers", "shard_max_samples",
-                     "shard_max_bytes"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-
-    @property
-    def policy_path(self) -> str | None:
-        """PATH of a saved-policy expert NAME:PATH (None for the planner)."""
-        return None if self.expert == "motion-planning" else self.expert.partition(":")[2]
-
-    @property
-    def expert_name(self) -> str:
-        return self.expert.partition(":")[0]
-
-    @property
-    def attempts_cap(self) -> int:
-        if self.max_attempts:
-            return self.max_attempts
-        return 3 * self.num_trajectories if self.policy_path is not None else 2 * self.num_trajectories + 10
-
-    def output_config(self) -> dict:
-        d = asdict(self)
-        for k in ("out", "workers", "overwrite", "progress", "max_attempts"):
-            d.pop(k)
-        return d
 
 
 def episode_seed(seed: int, attempt: int) -> int:
@@ -204,6 +128,11 @@ class CollectFailed(DprDataError):
 
 
 def collect_demos(cfg: CollectDemosConfig) -> Manifest:
+    with engine_session(cfg.engine, min(cfg.workers, cfg.attempts_cap), cfg.ray_address):  # before OUT is touched
+        return _collect(cfg)
+
+
+def _collect(cfg: CollectDemosConfig) -> Manifest:
     from .runtime import check_task
 
     check_task(cfg.task)
@@ -241,7 +170,8 @@ def collect_demos(cfg: CollectDemosConfig) -> Manifest:
     bar = tqdm(total=N, unit="traj", desc=f"collect {cfg.task}", disable=not cfg.progress, dynamic_ncols=True)
     bar.update(min(N, sum(r["success"] for r in done.values())))
     workers = min(cfg.workers, cap)
-    with worker_pool(workers, initializer=_init_worker, initargs=(cfg, 1 if workers > 1 else None)) as pool:
+    with task_pool(cfg.engine, workers, initializer=_init_worker, initargs=(cfg, 1 if workers > 1 else None),
+                   address=cfg.ray_address) as pool:
         todo = iter(k for k in range(cap) if k not in done)
         running = {}
         while (wins := selected()) is None:
@@ -252,7 +182,10 @@ def collect_demos(cfg: CollectDemosConfig) -> Manifest:
             finished, _ = wait(running, return_when=FIRST_COMPLETED)
             for f in finished:
                 k = running.pop(f)
-                done[k] = f.result()
+                try:
+                    done[k] = f.result()
+                except UnitLost as e:  # its worker died on every retry: what is staged stays, a rerun resumes
+                    raise CollectFailed(f"{cfg.task}: attempt {k} (seed {episode_seed(cfg.seed, k)}): {e}") from None
                 if done[k]["success"]:
                     bar.update()
                 tried = len(done)

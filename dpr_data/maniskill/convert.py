@@ -13,66 +13,24 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 from tqdm import tqdm
-from tyro.conf import Positional
 
-from ..errors import ConfigError, SourceError
+from ..engines import UnitLost, engine_session, task_pool
+from ..errors import SourceError
 from ..shards.manifest import Manifest, write_manifest
 from ..shards.output_dir import begin_output, commit_output
+from .config import ConvertDemosConfig
 from .crosscheck import check_file, episode_seed
 from .observations import camera_images, proprio_groups, task_goal
 from .output import KIND, STAGING, StagedTrajectory, clear_task_output, load_staged, stage_trajectory, write_task_output
 from .trajectory import Trajectory, check_finite_actions
-
-
-@dataclass(frozen=True)
-class ConvertDemosConfig:
-    """Convert a ManiSkill 2 or 3 trajectory file (.h5 with its .json) into BC shards."""
-
-    file: Positional[Path]
-    """The .h5 trajectory file; its .json must lie beside it."""
-    out: Path
-    """Output folder; the task's shards go to OUT/<task>/."""
-    control_mode: str = "pd_ee_delta_pose"
-    """For files without observations (replayed here): control mode of the recorded actions."""
-    image_size: int = 128
-    """For files without observations: side of the rendered square images."""
-    depth: bool = False
-    """Keep each camera's depth (uint16 mm) where the file or the replay has it."""
-    max_episode_steps: int = 300
-    """For files without observations: episode limit of the replay."""
-    count: int = 0
-    """Convert only the first COUNT trajectories of the file (0: all)."""
-    seed: int = 0
-    """Seeds the 8/1/1 split."""
-    shard_max_samples: int = 2000
-    """At most this many steps per shard."""
-    shard_max_bytes: int = 256 * 2**20
-    """At most this many bytes per shard."""
-    overwrite: bool = False
-    """Replace an output built with other options."""
-    progress: bool = True
-    """Show a progress bar."""
-
-    def __post_init__(self) -> None:
-        if self.count < 0:
-            raise ConfigError(f"--count must be >= 0, got {self.count}")
-        for name in ("image_size", "max_episode_steps", "shard_max_samples", "shard_max_bytes"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-
-    def output_config(self) -> dict:
-        d = asdict(self)
-        for k in ("out", "overwrite", "progress"):
-            d.pop(k)
-        d["file"] = str(Path(self.file).resolve())
-        return d
 
 
 @contextmanager
@@ -145,6 +103,11 @@ def _episodes(path: Path) -> tuple[dict, list[dict]]:
 
 
 def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
+    with engine_session(cfg.engine, cfg.workers, cfg.ray_address):  # ready (Ray connected) before OUT is touched
+        return _convert(cfg)
+
+
+def _convert(cfg: ConvertDemosConfig) -> Manifest:
     path = Path(cfg.file)
     if not path.is_file():
         raise SourceError(f"{path}: missing")
@@ -182,32 +145,16 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
             return old
         write_manifest(out, Manifest(kind=KIND, config=cfg.output_config()))
         staging = out / STAGING
-        envs = None
-        staged: list[StagedTrajectory] = []
-        action_space = None
-        try:
-            for ep in tqdm(episodes, desc=f"convert {task}", unit="traj", disable=not cfg.progress):
-                tid = int(ep["episode_id"])
-                where = f"{path}:traj_{tid}"
-                st = load_staged(staging / f"traj-{tid:06d}.json")
-                if st is None:
-                    g = h5[f"traj_{tid}"]
-                    if observed:
-                        traj = read_observed(g, task, episode_seed(ep), cfg.depth, where)
-                    else:
-                        if envs is None:
-                            from .rollout import RenderEnvs
-
-                            envs = RenderEnvs.create(task, cfg.control_mode, cfg.image_size, cfg.depth,
-                                                     cfg.max_episode_steps)
-                            action_space = envs.record.action_space
-                        actions = np.asarray(_need(g, "actions", where)[()], np.float32)
-                        traj = envs.render_joint_actions(actions, episode_seed(ep), source=where)
-                    st = stage_trajectory(traj, tid, staging, f"traj-{tid:06d}", action_space)
-                staged.append(st)
-        finally:
-            if envs is not None:
-                envs.close()
+        staged = {int(ep["episode_id"]): load_staged(staging / f"traj-{int(ep['episode_id']):06d}.json")
+                  for ep in episodes}
+        todo = [ep for ep in episodes if staged[int(ep["episode_id"])] is None]
+        bar = tqdm(total=len(episodes), initial=len(episodes) - len(todo), desc=f"convert {task}", unit="traj",
+                   disable=not cfg.progress)
+        with bar:
+            for tid, st in _convert_units(cfg, h5, path, task, observed, todo, staging):
+                staged[tid] = st
+                bar.update()
+    staged = [staged[int(ep["episode_id"])] for ep in episodes]
     layout = staged[0].layout
     from .rollout import ROBOT
 
@@ -229,6 +176,79 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
     return manifest
 
 
+# --- one trajectory, in this process, a worker process or a Ray task ----------------------------------------
+
+_WORKER: dict = {}  # this process's open trajectory files and replay envs, kept between its units
+
+
+def _convert_one(cfg: ConvertDemosConfig, path: str, task: str, observed: bool, ep: dict,
+                 staging: Path) -> StagedTrajectory:
+    """Read (or replay and render) one trajectory of the file and stage it."""
+    tid = int(ep["episode_id"])
+    where = f"{path}:traj_{tid}"
+    h5 = _WORKER.get(("h5", path))
+    if h5 is None:
+        try:
+            h5 = _WORKER[("h5", path)] = h5py.File(path, "r")
+        except OSError as e:
+            raise SourceError(f"{path}: not a readable HDF5 file: {e}") from None
+    g = h5[f"traj_{tid}"]
+    action_space = None
+    if observed:
+        traj = read_observed(g, task, episode_seed(ep), cfg.depth, where)
+    else:
+        envs = _WORKER.get("envs")
+        if envs is None:
+            from .rollout import RenderEnvs
+
+            envs = _WORKER["envs"] = RenderEnvs.create(task, cfg.control_mode, cfg.image_size, cfg.depth,
+                                                       cfg.max_episode_steps)
+        action_space = envs.record.action_space
+        actions = np.asarray(_need(g, "actions", where)[()], np.float32)
+        traj = envs.render_joint_actions(actions, episode_seed(ep), source=where)
+    return stage_trajectory(traj, tid, staging, f"traj-{tid:06d}", action_space)
+
+
+def _close_worker() -> None:
+    envs = _WORKER.pop("envs", None)
+    if envs is not None:
+        envs.close()
+    for k in [k for k in _WORKER if isinstance(k, tuple)]:
+        _WORKER.pop(k).close()
+
+
+def _convert_units(cfg: ConvertDemosConfig, h5: h5py.File, path: Path, task: str, observed: bool, todo: list[dict],
+                   staging: Path) -> Iterator[tuple[int, StagedTrajectory]]:
+    """(trajectory id, staged) as each finishes: here with one worker on the local engine (the file already open),
+    else in worker processes or Ray tasks (each opens the file itself)."""
+    if not todo:
+        return
+    if cfg.engine == "local" and cfg.workers <= 1:
+        _WORKER[("h5", str(path))] = h5
+        try:
+            for ep in todo:
+                yield int(ep["episode_id"]), _convert_one(cfg, str(path), task, observed, ep, staging)
+        finally:
+            _WORKER.pop(("h5", str(path)), None)  # the caller's handle: closed by the caller
+            _close_worker()
+        return
+    with task_pool(cfg.engine, min(cfg.workers, len(todo)), address=cfg.ray_address) as pool:
+        queue = iter(todo)
+        running: dict[Future, dict] = {}
+        while True:
+            while len(running) < 2 * pool.capacity and (ep := next(queue, None)) is not None:
+                running[pool.submit(_convert_one, cfg, str(path), task, observed, ep, staging)] = ep
+            if not running:
+                return
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for f in done:
+                ep = running.pop(f)
+                try:
+                    yield int(ep["episode_id"]), f.result()
+                except UnitLost as e:  # its worker died on every retry: what is staged stays, a rerun resumes
+                    raise SourceError(f"{path}:traj_{ep['episode_id']}: {e}") from None
+
+
 def _preflight(h5: h5py.File, episodes: list[dict], observed: bool, task: str, depth: bool, path: Path) -> None:
     """Read every trajectory once (no encoding) so that missing keys, mismatched lengths and NaN actions are
     reported before the output folder is created, resumed or (with --overwrite) cleared."""
@@ -242,7 +262,7 @@ def _preflight(h5: h5py.File, episodes: list[dict], observed: bool, task: str, d
 
 
 def _image_side(st: StagedTrajectory) -> int:
-    from ..loaders.decode import decode_member
+    from ..shards.decode import decode_member
     from ..shards.writer import iter_tar_samples
 
     _, members = next(iter_tar_samples(st.tar))

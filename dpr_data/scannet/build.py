@@ -27,13 +27,13 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from tqdm import tqdm
 
+from ..engines import UnitLost, engine_session, task_pool
 from ..errors import DprDataError, ShardError, SourceError
 from ..shards.index import read_index, write_index
 from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, Manifest, SceneRecord, ShardRecord, write_manifest
 from ..shards.output_dir import begin_output, commit_output
 from ..shards.pack import SplitPacker
 from ..shards.verify import sha256_file
-from ..workers import worker_pool
 from .config import BuildScanNetConfig
 from .frames import INDEX_SCHEMA, ChunkResult, ChunkTask, EncodeOptions, load_staged, process_chunk
 from .source import SceneSource, find_scenes, open_scan
@@ -147,23 +147,33 @@ def _plan_scene(src: SceneSource, split: str, cfg: BuildScanNetConfig, out: Path
     return plan
 
 
-def _run_tasks(tasks: list[ChunkTask], workers: int) -> Iterator[ChunkResult]:
-    """Results as they finish; in worker processes unless workers == 1."""
-    if workers <= 1 or len(tasks) <= 1:
+def _run_tasks(tasks: list[ChunkTask], workers: int, engine: str = "local",
+               address: str | None = None) -> Iterator[ChunkResult]:
+    """Results as they finish: in this process (local engine, one worker), worker processes or Ray tasks. A chunk
+    the engine lost (its worker died on every retry) comes back as that chunk's error, so its scene is reported
+    by name like a bad one."""
+    if not tasks:
+        return
+    if engine == "local" and (workers <= 1 or len(tasks) <= 1):
         yield from map(process_chunk, tasks)
         return
-    # spawn: no fork of a process that has threads (tqdm, OpenCV); a Ctrl-C ends the workers quietly (workers.py)
-    with worker_pool(min(workers, len(tasks))) as pool:
+    # spawn: no fork of a process that has threads (tqdm, OpenCV); a Ctrl-C ends the workers quietly (engines/local.py)
+    with task_pool(engine, min(workers, len(tasks)), address=address) as pool:
         todo = iter(tasks)
-        running: set[Future] = set()
-        while True:  # an interrupt or error ends the workers at once (worker_pool), dropping what is queued
-            while len(running) < 4 * workers and (t := next(todo, None)) is not None:
-                running.add(pool.submit(process_chunk, t))
+        running: dict[Future, ChunkTask] = {}
+        while True:  # an interrupt or error ends the workers at once (task_pool), dropping what is queued
+            while len(running) < 4 * pool.capacity and (t := next(todo, None)) is not None:
+                running[pool.submit(process_chunk, t)] = t
             if not running:
                 return
-            done, running = wait(running, return_when=FIRST_COMPLETED)
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
             for f in done:
-                yield f.result()
+                t = running.pop(f)
+                try:
+                    yield f.result()
+                except UnitLost as e:
+                    yield ChunkResult(t.scene.scene_id, t.chunk, len(t.entries), status="error",
+                                      error=f"{t.scene.path} chunk {t.chunk}: {e}")
 
 
 # --- packing ----------------------------------------------------------------------------------------
@@ -206,6 +216,11 @@ def _remove_stale_shards(out: Path, manifest: Manifest) -> None:
 def build_scannet(cfg: BuildScanNetConfig) -> BuildReport:
     """Build (or resume) OUT from SOURCE. Raises DprDataError for a problem with the whole build; a bad
     scene is recorded in the manifest and listed in the report's errors (or raises, with --on-error fail)."""
+    with engine_session(cfg.engine, cfg.workers, cfg.ray_address):  # ready (Ray connected) before OUT is touched
+        return _build(cfg)
+
+
+def _build(cfg: BuildScanNetConfig) -> BuildReport:
     final = Path(cfg.out)
     scenes = find_scenes(cfg.source)
     old, out = prepare_output(final, cfg)  # out: where this run writes (final, or its --overwrite staging)
@@ -284,7 +299,8 @@ def build_scannet(cfg: BuildScanNetConfig) -> BuildReport:
     with tqdm(total=total, initial=staged, unit="frame", desc="build-scannet", disable=not cfg.progress,
               dynamic_ncols=True) as bar:
         advance()
-        for r in _run_tasks(pending, cfg.num_workers):
+        workers = cfg.num_workers if cfg.engine == "local" else cfg.workers  # ray, 0: the cluster's CPUs
+        for r in _run_tasks(pending, workers, cfg.engine, cfg.ray_address):
             results[(r.scene_id, r.chunk)] = r
             bar.update(r.num_frames)
             advance()

@@ -40,7 +40,11 @@ class BuildScanNetConfig:
     shard_max_bytes: int = 256 * 2**20
     """At most this many bytes per shard (tar headers included)."""
     workers: int = 0
-    """Worker processes (0: all cores). The shards are byte-identical whatever this is."""
+    """Worker processes, or Ray tasks at once (0: all cores). The shards are byte-identical whatever this is."""
+    engine: Literal["local", "ray"] = "local"
+    """Where the chunks are encoded: this machine's processes, or Ray tasks (the `.[ray]` extra); same bytes."""
+    ray_address: str | None = None
+    """--engine ray: the cluster (HOST:PORT, ray://HOST:PORT, auto; else RAY_ADDRESS; else a local Ray)."""
     on_error: Literal["continue", "fail"] = "continue"
     """On a bad scene: record it and build the others (exit non-zero at the end), or stop at once."""
     overwrite: bool = False
@@ -82,7 +86,7 @@ class BuildScanNetConfig:
     def output_config(self) -> dict:
         """The options that decide what is written: a rerun resumes only if these are equal."""
         d = asdict(self)
-        for k in ("out", "workers", "on_error", "overwrite", "progress"):
+        for k in ("out", "workers", "engine", "ray_address", "on_error", "overwrite", "progress"):
             d.pop(k)
         d["source"] = str(Path(self.source).resolve())
         return d

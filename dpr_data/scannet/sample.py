@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..workers import worker_pool
+from ..engines.local import worker_pool
 from .align import scale_intrinsics
 from .sens_writer import SensWriter
 

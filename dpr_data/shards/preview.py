@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from ..errors import ShardError
-from ..loaders.decode import decode_member
+from ..shards.decode import decode_member
 from .manifest import read_manifest
 from .writer import iter_tar_samples
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ..errors import ShardError
-from ..loaders.decode import DecodeError, decode_member
+from ..shards.decode import DecodeError, decode_member
 from .index import read_index
 from .manifest import read_manifest
 from .writer import iter_tar_samples

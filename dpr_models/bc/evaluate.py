@@ -28,8 +28,8 @@ import torch
 from safetensors.torch import load_file
 from tqdm import tqdm
 
+from dpr_data.engines.local import worker_pool
 from dpr_data.loaders import OnlineObservations, check_action_size
-from dpr_data.workers import worker_pool
 
 from ..checkpoint import resolve_run_checkpoint
 from ..devices import resolve_device, to_device

@@ -65,6 +65,7 @@ def test_verify_reports_the_damaged_shard(sample_source, tmp_path):
 
 def test_the_cli_starts_without_torch():
     """`dpr-data` starts in a fraction of a second: no torch, torchvision or simulator at start-up."""
-    code = "import sys, dpr_data.cli; print(sorted(m for m in ('torch', 'torchvision', 'mani_skill') if m in sys.modules))"
+    code = ("import sys, dpr_data.cli; print(sorted(m for m in ('torch', 'torchvision', 'mani_skill', 'ray') "
+            "if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert r.stdout.strip() == "[]"

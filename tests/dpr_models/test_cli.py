@@ -55,3 +55,15 @@ def test_the_wrong_kind_of_build_is_one_line_before_anything_is_created(sample_s
         lines = capsys.readouterr().err.strip().splitlines()
         assert rc == 1 and len(lines) == 1, (args, lines)
         assert holds in lines[0] and str(args[2]) in lines[0] and not out.exists(), (args, lines)
+
+
+def test_the_cli_starts_without_torch():
+    """`dpr-train --help` and the parsing of every subcommand's options need no torch, torchvision or simulator:
+    each subcommand imports what it runs."""
+    import subprocess
+    import sys
+
+    code = ("import sys, dpr_models.cli; print(sorted(m for m in ('torch', 'torchvision', 'mani_skill', 'ray') "
+            "if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == "[]"

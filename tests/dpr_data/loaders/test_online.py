@@ -7,7 +7,7 @@ import pytest
 import webdataset as wds
 
 from dpr_data.loaders import OnlineObservations
-from dpr_data.loaders.decode import decode_member
+from dpr_data.shards.decode import decode_member
 from dpr_data.shards.manifest import read_manifest
 
 

@@ -128,7 +128,7 @@ def test_batched_overlap_estimates_equal_frustum_overlap():
 
 def test_a_scenes_frames_are_decoded_once_and_dropped_after_their_last_pair(monkeypatch):
     from dpr_data.loaders import pairs as mod
-    from dpr_data.loaders.decode import DecodeError
+    from dpr_data.shards.decode import DecodeError
 
     calls = []
 

@@ -361,7 +361,7 @@ def test_only_this_projects_member_types_decode(tmp_path):
     import io
     import pickle
 
-    from dpr_data.loaders.decode import DecodeError, decode_member
+    from dpr_data.shards.decode import DecodeError, decode_member
 
     buf = io.BytesIO()
     np.save(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)  # an object array: needs unpickling

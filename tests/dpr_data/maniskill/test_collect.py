@@ -14,27 +14,16 @@ import pyarrow.parquet as pq
 import pytest
 import webdataset as wds
 
-from dpr_data.loaders.decode import decode_member
 from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
+from dpr_data.shards.decode import decode_member
 from dpr_data.shards.verify import verify
-from tests.conftest import ctrl_c, interruptible
-
-
-def tree_bytes(d: Path) -> dict[str, bytes]:
-    return {p.relative_to(d).as_posix(): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+from tests.conftest import ctrl_c, interruptible, tree_bytes
 
 
 def task_samples(task_dir: Path) -> dict[str, dict]:
     m = json.loads((task_dir / "manifest.json").read_text())
     urls = [str(task_dir / s["path"]) for rec in m["splits"].values() for s in rec["shards"]]
     return {s["__key__"]: s for s in wds.WebDataset(urls, shardshuffle=False)}
-
-
-@pytest.fixture(scope="module")
-def pickcube(tmp_path_factory):
-    out = tmp_path_factory.mktemp("collect")
-    m = collect_demos(CollectDemosConfig(task="PickCube-v1", out=out, num_trajectories=3, workers=1, progress=False))
-    return out / "PickCube-v1", m
 
 
 def test_shards_decode_and_images_are_real(pickcube):

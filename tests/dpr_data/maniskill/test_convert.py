@@ -15,8 +15,8 @@ import pytest
 import webdataset as wds
 
 from dpr_data.errors import SourceError
-from dpr_data.loaders.decode import decode_member
 from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
+from dpr_data.shards.decode import decode_member
 from dpr_data.shards.verify import verify
 from tests.conftest import FIXTURES
 

@@ -24,18 +24,13 @@ from dpr_data.scannet.sens import SensReader
 from dpr_data.scannet.splits import keep_fraction
 from dpr_data.shards.manifest import read_manifest
 from dpr_data.shards.verify import verify
+from tests.conftest import tree_bytes
 
 
 def cfg(src, out, **kw) -> BuildScanNetConfig:
     kw.setdefault("frame_skip", 2)
     kw.setdefault("workers", 1)
     return BuildScanNetConfig(source=Path(src), out=Path(out), progress=False, **kw)
-
-
-def tree_bytes(out: Path) -> dict[str, bytes]:
-    """Every file a build left, by relative path (an --overwrite in progress, OUT/.overwrite/, aside)."""
-    return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
-            if p.is_file() and not p.relative_to(out).as_posix().startswith(".overwrite/")}
 
 
 @pytest.fixture(scope="module")

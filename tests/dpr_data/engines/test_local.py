@@ -1,4 +1,4 @@
-"""dpr_data.workers: a Ctrl-C that lands while the workers are being started is not lost."""
+"""dpr_data.engines.local: a Ctrl-C that lands while the workers are being started is not lost."""
 
 import subprocess
 import sys
@@ -7,7 +7,7 @@ import textwrap
 SCRIPT = textwrap.dedent("""
     import os, signal, sys
     from concurrent.futures import ProcessPoolExecutor
-    from dpr_data.workers import worker_pool
+    from dpr_data.engines.local import worker_pool
 
     launch = ProcessPoolExecutor._launch_processes
 

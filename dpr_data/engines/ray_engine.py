@@ -1,0 +1,169 @@
+"""The Ray engine: each unit of work is one Ray task asking for one CPU, retried by Ray when its worker process
+or node dies (`RETRIES` times, Ray's default), its Future settled in the driver.
+
+The cluster: `address` (or RAY_ADDRESS; `ray://host:port` for Ray Client, `host:port` of a head node, `auto`),
+else a local Ray started for the run with `workers` CPUs and shut down after it. A Ray session the caller has
+already started (`ray.init()` in a notebook or a test) is used as it is and left running. An address is tried
+with a plain TCP connection first, so one that does not answer is one line within CONNECT_TIMEOUT seconds
+(ray.init itself would wait for it far longer).
+
+The tasks read their inputs and write their staging files where the driver says, so on a cluster of several
+machines the source and the output must be reachable from every node (a shared file system, or object storage
+through fsspec URLs). dpr must be installed on the nodes (or shipped with a runtime_env).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import sys
+import uuid
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, InvalidStateError
+from contextlib import contextmanager
+from urllib.parse import urlsplit
+
+from . import EngineError, UnitLost
+
+RETRIES = 3  # Ray's default max_retries for a task whose worker died
+CONNECT_TIMEOUT = 10.0
+INSTALL = "pip install 'dpr[ray]' (or: pip install 'ray[data]')"
+
+_TOKEN: str | None = None  # in a Ray worker process: the run whose initializer has run here
+
+
+def _run(token: str, init: tuple | None, cwd: str, fn: Callable, args: tuple):
+    """A unit in a Ray worker: in the driver's working directory where this node has it (relative paths mean
+    the same as in the driver on one machine), the run's initializer first if this process has not run it."""
+    global _TOKEN
+    if os.getcwd() != cwd and os.path.isdir(cwd):
+        os.chdir(cwd)
+    if init is not None and _TOKEN != token:
+        initializer, initargs = init
+        initializer(*initargs)
+        _TOKEN = token
+    return fn(*args)
+
+
+def _check_answers(address: str) -> None:
+    if address in ("auto", "local"):
+        return
+    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError:
+        host = port = None
+    if not host or not port:
+        raise EngineError(f"Ray address {address!r}: expected HOST:PORT, ray://HOST:PORT or auto")
+    try:
+        socket.create_connection((host, port), timeout=CONNECT_TIMEOUT).close()
+    except OSError as e:
+        raise EngineError(f"Ray cluster at {address} does not answer ({e.strerror or e}); start one with "
+                          "`ray start --head`, or leave out --ray-address to run a local Ray") from None
+
+
+def _import_ray():
+    os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "error")  # read at import: not a warning a second while an address is tried
+    try:
+        import ray
+    except ImportError:
+        raise EngineError(f"--engine ray needs Ray, which is not installed: {INSTALL}") from None
+    return ray
+
+
+@contextmanager
+def _fd2_muted() -> Iterator[None]:
+    try:
+        sys.stderr.flush()
+        saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    except (OSError, ValueError, AttributeError):  # no usable fd 2: run as it is
+        yield
+        return
+    os.dup2(null, 2)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
+class RayPool:
+    """submit(fn, *args) -> concurrent.futures.Future of fn(*args) run as a Ray task (see the module doc)."""
+
+    def __init__(self, ray, capacity: int, initializer: Callable | None, initargs: tuple):
+        self.ray, self.capacity = ray, capacity
+        self.token = uuid.uuid4().hex
+        self.init = ray.put((initializer, initargs)) if initializer is not None else None
+        self.remote = ray.remote(_run)
+        self.refs: dict[Future, object] = {}
+
+    def submit(self, fn: Callable, *args) -> Future:
+        name = getattr(fn, "__name__", "task")
+        # named after the unit's function: the worker shows as ray::<name> in ps and the dashboard
+        ref = self.remote.options(num_cpus=1, max_retries=RETRIES, retry_exceptions=False, name=name).remote(
+            self.token, self.init, os.getcwd(), fn, args)
+        out: Future = Future()
+        self.refs[out] = ref
+        ref.future().add_done_callback(lambda f: self._settle(f, out, name))
+        return out
+
+    def _settle(self, f: Future, out: Future, name: str) -> None:
+        exc = self.ray.exceptions
+        try:
+            result, error = f.result(), None
+        except exc.RayTaskError as e:  # the unit itself raised: hand back its own exception
+            cause = getattr(e, "cause", None)
+            result, error = None, cause if isinstance(cause, BaseException) else e
+        except Exception as e:  # noqa: BLE001 - worker/node died past the retries, object lost, cancelled
+            result, error = None, UnitLost(f"{name}: lost on the Ray cluster after {RETRIES} retries "
+                                           f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})")
+        self.refs.pop(out, None)
+        try:
+            out.set_exception(error) if error is not None else out.set_result(result)
+        except InvalidStateError:  # cancelled by the driver meanwhile
+            pass
+
+    def cancel_all(self) -> None:
+        for out, ref in list(self.refs.items()):
+            out.cancel()
+            try:
+                self.ray.cancel(ref, force=True)
+            except Exception:  # noqa: BLE001 - already finished or gone
+                pass
+
+
+@contextmanager
+def ray_session(workers: int, address: str | None) -> Iterator:
+    """Ray connected (or a local Ray started) for the block and shut down after it; a session the caller
+    started is used as it is and left running."""
+    ray = _import_ray()
+    if ray.is_initialized():
+        yield ray
+        return
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address:
+        _check_answers(address)
+    kw = {} if address else {"num_cpus": workers or len(os.sched_getaffinity(0))}
+    try:
+        with _fd2_muted():  # Ray's C++ client logs each retry of an address that is not a Ray head to fd 2
+            ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
+                     **kw)
+    except (ConnectionError, RuntimeError, ValueError) as e:
+        raise EngineError(f"Ray at {address or 'a local instance'}: cannot start or connect "
+                          f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+@contextmanager
+def ray_pool(workers: int, initializer: Callable | None, initargs: tuple, address: str | None) -> Iterator[RayPool]:
+    with ray_session(workers, address) as ray:
+        pool = RayPool(ray, workers or max(1, int(ray.cluster_resources().get("CPU", 1))), initializer, initargs)
+        try:
+            yield pool
+        finally:
+            pool.cancel_all()

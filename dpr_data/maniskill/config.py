@@ -1,0 +1,136 @@
+"""The options of `dpr-data collect-demos` and `convert-demos` (light: the CLI reads them without the simulator,
+h5py or torch). Both write the same BC shards through the same output options (`DemosOutput`)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+from tyro.conf import Positional
+
+from ..errors import ConfigError
+
+
+@dataclass(frozen=True, kw_only=True)
+class DemosOutput:
+    """Where and how a demos build writes, and where its units run (none of it changes what is written except
+    the shard limits)."""
+
+    out: Path
+    """Output folder; the task's shards go to OUT/<task>/."""
+    workers: int = 1
+    """Worker processes, or Ray tasks at once (ManiSkill on CPU runs one env per process). The output is the same
+    whatever this is."""
+    engine: Literal["local", "ray"] = "local"
+    """Where the units run: this machine's processes, or Ray tasks (the `.[ray]` extra); the same bytes."""
+    ray_address: str | None = None
+    """--engine ray: the cluster (HOST:PORT, ray://HOST:PORT, auto; else RAY_ADDRESS; else a local Ray)."""
+    shard_max_samples: int = 2000
+    """At most this many steps per shard."""
+    shard_max_bytes: int = 256 * 2**20
+    """At most this many bytes per shard."""
+    overwrite: bool = False
+    """Replace an output built with other options."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    VOLATILE = ("out", "workers", "engine", "ray_address", "overwrite", "progress")  # not part of the output's identity
+
+    def _check_positive(self, *names: str) -> None:
+        for name in ("workers", "shard_max_samples", "shard_max_bytes", *names):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+
+    def output_config(self) -> dict:
+        """The options that decide what is written: a rerun resumes only if these are equal."""
+        d = asdict(self)
+        for k in self.VOLATILE:
+            d.pop(k)
+        return d
+
+
+@dataclass(frozen=True)
+class CollectDemosConfig(DemosOutput):
+    """Collect expert demonstrations of a ManiSkill 3 task into BC shards (two RGB views, named proprio groups)."""
+
+    task: str
+    """ManiSkill 3 task id, e.g. PickCube-v1, StackCube-v1."""
+    expert: str = "motion-planning"
+    """motion-planning (ManiSkill's own Panda solutions), policy:PATH (a dpr-train bc run or checkpoint), dapg:RUN or
+    rlpd:RUN (a dpr-train dapg state expert), or any NAME:PATH registered under the dpr.experts entry points; a
+    saved policy is rolled out in the recording env (see experts/policy.py)."""
+    num_trajectories: int = 10
+    """Successful trajectories to keep."""
+    control_mode: str = "pd_ee_delta_pose"
+    """Control mode of the recorded actions (the planner acts in pd_joint_pos; converted as ManiSkill's replay tool does)."""
+    image_size: int = 128
+    """Side of the square camera images."""
+    depth: bool = False
+    """Also record each camera's depth (uint16 mm)."""
+    shader: Literal["minimal", "default", "rt", "rt-med", "rt-fast"] = "minimal"
+    """SAPIEN shader pack of the cameras: minimal (ManiSkill's default for sensors, fastest), default, or the ray
+    tracers (rt*: a GPU renderer's job)."""
+    max_episode_steps: int = 300
+    """Episode limit for the rollouts (motion-planned demos run past the tasks' 50-step default)."""
+    seed: int = 0
+    """Seeds the attempts' episode seeds and the 8/1/1 split."""
+    max_attempts: int = 0
+    """Give up after this many attempts (0: 2 * N + 10 for the planner, 3 * N for a saved policy)."""
+
+    VOLATILE = (*DemosOutput.VOLATILE, "max_attempts")
+
+    def __post_init__(self) -> None:
+        if self.expert != "motion-planning":
+            from .experts.policy import expert_names
+
+            name, sep, path = self.expert.partition(":")
+            if not sep or not path or name not in expert_names():
+                raise ConfigError(f"--expert {self.expert!r}: choose motion-planning or NAME:PATH with NAME one of "
+                                  f"{', '.join(expert_names()) or '(none registered: reinstall dpr)'}")
+        self._check_positive("num_trajectories", "image_size", "max_episode_steps")
+
+    @property
+    def policy_path(self) -> str | None:
+        """PATH of a saved-policy expert NAME:PATH (None for the planner)."""
+        return None if self.expert == "motion-planning" else self.expert.partition(":")[2]
+
+    @property
+    def expert_name(self) -> str:
+        return self.expert.partition(":")[0]
+
+    @property
+    def attempts_cap(self) -> int:
+        if self.max_attempts:
+            return self.max_attempts
+        return 3 * self.num_trajectories if self.policy_path is not None else 2 * self.num_trajectories + 10
+
+
+@dataclass(frozen=True)
+class ConvertDemosConfig(DemosOutput):
+    """Convert a ManiSkill 2 or 3 trajectory file (.h5 with its .json) into BC shards."""
+
+    file: Positional[Path]
+    """The .h5 trajectory file; its .json must lie beside it."""
+    control_mode: str = "pd_ee_delta_pose"
+    """For files without observations (replayed here): control mode of the recorded actions."""
+    image_size: int = 128
+    """For files without observations: side of the rendered square images."""
+    depth: bool = False
+    """Keep each camera's depth (uint16 mm) where the file or the replay has it."""
+    max_episode_steps: int = 300
+    """For files without observations: episode limit of the replay."""
+    count: int = 0
+    """Convert only the first COUNT trajectories of the file (0: all)."""
+    seed: int = 0
+    """Seeds the 8/1/1 split."""
+
+    def __post_init__(self) -> None:
+        if self.count < 0:
+            raise ConfigError(f"--count must be >= 0, got {self.count}")
+        self._check_positive("image_size", "max_episode_steps")
+
+    def output_config(self) -> dict:
+        d = super().output_config()
+        d["file"] = str(Path(self.file).resolve())
+        return d

@@ -1,0 +1,146 @@
+"""The Ray engine on a real local 2-CPU Ray: the same bytes as the local engine for build-scannet, collect-demos
+and convert-demos, a worker killed mid-task retried, a unit lost past the retries named, bad addresses one line."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import wait
+from pathlib import Path
+
+import psutil
+import pytest
+
+from dpr_data.engines import EngineError, UnitLost, engine_session, task_pool
+from dpr_data.errors import ConfigError
+from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
+from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
+from dpr_data.scannet.build import build_scannet
+from dpr_data.scannet.config import BuildScanNetConfig
+from tests.conftest import MS3_FILE, tree_bytes
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _by_value(ray_local):
+    """This module's helpers travel to the Ray workers by value (the workers need not import tests/)."""
+    ray_local.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+
+
+def die_once(marker: str) -> int:
+    if not os.path.exists(marker):
+        Path(marker).write_text("")
+        os.kill(os.getpid(), signal.SIGKILL)  # the worker process dies mid-task
+    return os.getpid()
+
+
+def always_die() -> None:
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def refuse(x: int) -> None:
+    raise ConfigError(f"bad value {x}")
+
+
+def setup(tag: str) -> None:  # process state (functions pickled by value each carry their own module globals)
+    os.environ[f"DPR_TEST_INIT_{tag}"] = str(int(os.environ.get(f"DPR_TEST_INIT_{tag}", "0")) + 1)
+
+
+def initialised(x: int) -> tuple[int, int]:
+    return os.getpid(), int(os.environ.get("DPR_TEST_INIT_run", "0"))
+
+
+def test_a_killed_worker_is_retried_a_lost_unit_is_named_and_errors_come_back_as_themselves(tmp_path):
+    with task_pool("ray", 2, initializer=setup, initargs=("run",)) as pool:
+        assert pool.capacity == 2
+        retried = pool.submit(die_once, str(tmp_path / "marker"))
+        assert retried.result(timeout=300) > 0 and (tmp_path / "marker").exists()  # ran again after the kill
+        with pytest.raises(ConfigError, match="bad value 3"):  # the unit's own exception, not a RayTaskError
+            pool.submit(refuse, 3).result(timeout=300)
+        with pytest.raises(UnitLost, match=r"always_die: lost on the Ray cluster after 3 retries"):
+            pool.submit(always_die).result(timeout=600)
+        got = [f.result(timeout=300) for f in [pool.submit(initialised, i) for i in range(6)]]
+        assert all(n == 1 for _, n in got)  # each worker process ran the initializer once, before its first unit
+
+
+def test_build_scannet_on_ray_is_byte_identical_even_with_a_worker_killed_mid_chunk(sample_source, tmp_path):
+    kw = dict(source=sample_source, frame_skip=1, workers=2, progress=False)
+    local = build_scannet(BuildScanNetConfig(out=tmp_path / "local", **kw))
+    killed: list[int] = []
+
+    def kill_one() -> None:  # the first Ray worker seen encoding a chunk is killed (SIGKILL)
+        deadline = time.time() + 300
+        while not killed and time.time() < deadline and not done.is_set():
+            for p in psutil.process_iter(["cmdline"]):
+                if p.info["cmdline"] and p.info["cmdline"][0].startswith("ray::process_chunk"):
+                    p.kill()
+                    killed.append(p.pid)
+                    break
+            time.sleep(0.005)
+
+    done = threading.Event()
+    killer = threading.Thread(target=kill_one)
+    killer.start()
+    try:
+        on_ray = build_scannet(BuildScanNetConfig(out=tmp_path / "ray", engine="ray", **kw))
+    finally:
+        done.set()
+        killer.join()
+    assert local.ok and on_ray.ok and killed
+    a, b = tree_bytes(tmp_path / "local"), tree_bytes(tmp_path / "ray")
+    assert a.keys() == b.keys() and a == b
+
+
+def test_collect_demos_on_ray_is_byte_identical(pickcube, tmp_path):
+    ref, _ = pickcube
+    collect_demos(CollectDemosConfig(task="PickCube-v1", out=tmp_path, num_trajectories=3, workers=2, engine="ray",
+                                     progress=False))
+    assert tree_bytes(tmp_path / "PickCube-v1") == tree_bytes(ref)
+
+
+def test_convert_demos_on_ray_is_byte_identical(ms3_demos, tmp_path):
+    convert_demos(ConvertDemosConfig(file=MS3_FILE, out=tmp_path, workers=2, engine="ray", progress=False))
+    assert tree_bytes(tmp_path / ms3_demos.name) == tree_bytes(ms3_demos)
+
+
+def test_ray_missing_or_an_address_that_does_not_answer_is_one_line_and_nothing_is_written(sample_source, tmp_path,
+                                                                                         monkeypatch):
+    cmd = [sys.executable, "-m", "dpr_data.cli", "build-scannet", str(sample_source), str(tmp_path / "out"),
+           "--engine", "ray", "--no-progress"]
+    t = time.time()
+    r = subprocess.run(cmd + ["--ray-address", "127.0.0.1:1"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and time.time() - t < 30
+    assert r.stderr.strip().splitlines()[-1].startswith("dpr-data: error: Ray cluster at 127.0.0.1:1 does not answer")
+    assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()
+    r = subprocess.run(cmd + ["--ray-address", "no-port-here"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and r.stderr.strip().splitlines()[-1] == (
+        "dpr-data: error: Ray address 'no-port-here': expected HOST:PORT, ray://HOST:PORT or auto")
+    assert not (tmp_path / "out").exists()
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if the extra were not installed
+    with pytest.raises(EngineError, match=r"needs Ray, which is not installed: pip install 'dpr\[ray\]'"):
+        with engine_session("ray", 2):
+            pass
+
+
+def test_the_cli_starts_a_local_ray_for_the_run_when_given_no_address(sample_source, tmp_path):
+    """No address and no Ray session in the process: the command starts its own local Ray (a second one beside
+    the tests'), builds the same bytes, and shuts it down."""
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    out = tmp_path / "cli"
+    subprocess.run([sys.executable, "-m", "dpr_data.cli", "build-scannet", str(sample_source), str(out), "--engine",
+                    "ray", "--workers", "2", "--frame-skip", "2", "--no-progress"], check=True, capture_output=True,
+                   env=env, timeout=600)
+    ref = build_scannet(BuildScanNetConfig(source=sample_source, out=tmp_path / "local", frame_skip=2, workers=1,
+                                           progress=False))
+    assert ref.ok and tree_bytes(out) == tree_bytes(tmp_path / "local")
+
+
+def test_unknown_engine_is_refused():
+    with pytest.raises(EngineError, match="--engine must be one of local, ray"):
+        with engine_session("spark"):
+            pass
+    with task_pool("local", 1) as pool:
+        assert pool.capacity == 1 and wait([pool.submit(abs, -2)])[0].pop().result() == 2
