@@ -1,12 +1,15 @@
 """Benchmark of `dpr-data build-scannet` against ScanNet's official approach and the codec floor.
 
-    python pipelines/bench_build_scannet.py [--scenes 2] [--frames 1500] [--frame-skip 10]
+    python pipelines/bench_build_scannet.py [--scenes 2] [--frames 1500] [--frame-skip 10] [--approaches NAME ...]
+    python pipelines/bench_build_scannet.py --ray-scheduling 2000     # units/s the Ray engine's driver schedules
 
 Source: procedural ScanNet-layout scans (1296x968 JPEG colour, 640x480 zlib depth; 30 rendered frames per
 scan, repeated, so making it is quick while every frame costs the same to decode). Every approach runs in
 its own subprocess, one after the other, in this one run; peak RSS is sampled over the whole process tree.
 
 - dpr (1 worker), dpr (all cores): build_scannet, frames/s per core and in all.
+- dpr --engine ray (all cores): the same on a local Ray of every core, once with Ray started inside the timed
+  run, once with Ray already up (a cluster's case). Same bytes; the cost is Ray's start and per-task overhead.
 - official: a faithful Python 3 port of ScanNet's SensorData.py (pipelines/reference/) loads each scan,
   exports every k-th frame to JPEG/PNG/txt files at the output size, and webdataset's ShardWriter packs
   them. "official, f.read" is the same with the original's byte-by-byte payload reads replaced.
@@ -43,6 +46,56 @@ def run_dpr(src: Path, out: Path, skip: int, workers: int) -> int:
 
     r = build_scannet(BuildScanNetConfig(source=src, out=out, frame_skip=skip, workers=workers, progress=False))
     return sum(s.frames_read for s in r.manifest.scenes.values())
+
+
+def run_dpr_ray(src: Path, out: Path, skip: int, warm: bool):
+    """build_scannet --engine ray on a local Ray of every core; warm: Ray started before the clock (returned as
+    setup time, taken off), as on a cluster that is already up."""
+    import logging
+
+    from dpr_data.scannet.build import build_scannet
+    from dpr_data.scannet.config import BuildScanNetConfig
+
+    setup = 0.0
+    if warm:
+        import ray
+
+        t = time.perf_counter()
+        ray.init(num_cpus=len(os.sched_getaffinity(0)), include_dashboard=False, log_to_driver=False,
+                 logging_level=logging.WARNING)
+        setup = time.perf_counter() - t
+    r = build_scannet(BuildScanNetConfig(source=src, out=out, frame_skip=skip, workers=0, engine="ray",
+                                         progress=False))
+    return sum(s.frames_read for s in r.manifest.scenes.values()), setup
+
+
+def ray_scheduling(tasks: int) -> dict:
+    """What the driver can schedule: `tasks` no-op units through the Ray engine's pool (as build-scannet submits
+    chunks: 4 per CPU in flight) on a local Ray of every core, and what that costs a whole-ScanNet plan."""
+    import logging
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    import ray
+
+    from dpr_data.engines import task_pool
+
+    ray.init(num_cpus=len(os.sched_getaffinity(0)), include_dashboard=False, log_to_driver=False,
+             logging_level=logging.WARNING)
+    try:
+        with task_pool("ray", 0) as pool:
+            pool.submit(abs, 1).result()  # workers up
+            t, running, todo = time.perf_counter(), set(), iter(range(tasks))
+            while True:
+                while len(running) < 4 * pool.capacity and (i := next(todo, None)) is not None:
+                    running.add(pool.submit(abs, i))
+                if not running:
+                    break
+                _, running = wait(running, return_when=FIRST_COMPLETED)
+            rate = tasks / (time.perf_counter() - t)
+    finally:
+        ray.shutdown()
+    chunks = 1513 * -(-2500 // 10 // 16)  # 1513 scans of ~2500 frames, every 10th, 16 frames a chunk
+    return {"tasks": tasks, "tasks_per_s": rate, "scannet_chunks": chunks, "scannet_overhead_s": chunks / rate}
 
 
 def run_official(src: Path, out: Path, skip: int, fast_read: bool) -> int:
@@ -98,12 +151,14 @@ def run_floor(src: Path, out: Path, skip: int, reduce: int) -> int:
 APPROACHES = {
     "dpr (1 worker)": lambda a: run_dpr(a.src, a.out, a.frame_skip, 1),
     "dpr (all cores)": lambda a: run_dpr(a.src, a.out, a.frame_skip, 0),
+    "dpr --engine ray (all cores), Ray started in the run": lambda a: run_dpr_ray(a.src, a.out, a.frame_skip, False),
+    "dpr --engine ray (all cores), Ray already up": lambda a: run_dpr_ray(a.src, a.out, a.frame_skip, True),
     "official SensorData.py + ShardWriter": lambda a: run_official(a.src, a.out, a.frame_skip, False),
     "official, f.read": lambda a: run_official(a.src, a.out, a.frame_skip, True),
     "codec floor": lambda a: run_floor(a.src, a.out, a.frame_skip, 1),
     "codec floor, reduced decode": lambda a: run_floor(a.src, a.out, a.frame_skip, 4),
 }
-CORES = {"dpr (all cores)": len(os.sched_getaffinity(0))}
+CORES = {k: len(os.sched_getaffinity(0)) for k in APPROACHES if "all cores" in k}
 
 
 # --- measuring ---------------------------------------------------------------------------------------
@@ -150,6 +205,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1500, help="frames per scan")
     ap.add_argument("--frame-skip", type=int, default=10)
     ap.add_argument("--work", type=Path, default=Path("bench_out"))
+    ap.add_argument("--approaches", nargs="+", help="only these rows (names as printed; default: all)")
+    ap.add_argument("--ray-scheduling", type=int, default=0, metavar="N",
+                    help="only measure the Ray engine's scheduling rate over N no-op units")
     ap.add_argument("--run", help=argparse.SUPPRESS)
     ap.add_argument("--src", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
@@ -157,7 +215,17 @@ def main() -> None:
     if a.run:  # child: time the work itself, not the interpreter's start
         t0 = time.perf_counter()
         frames = APPROACHES[a.run](a)
-        print(json.dumps({"frames": frames, "seconds": time.perf_counter() - t0}))
+        seconds = time.perf_counter() - t0
+        if isinstance(frames, tuple):  # (frames, set-up seconds not to count)
+            frames, setup = frames
+            seconds -= setup
+        print(json.dumps({"frames": frames, "seconds": seconds}))
+        return
+    if a.ray_scheduling:
+        r = ray_scheduling(a.ray_scheduling)
+        print(f"Ray engine scheduling on {len(os.sched_getaffinity(0))} local CPUs: {r['tasks_per_s']:.0f} units/s over "
+              f"{r['tasks']} no-op units; a whole-ScanNet plan ({r['scannet_chunks']} chunks) spends "
+              f"{r['scannet_overhead_s']:.0f} s of driver time scheduling")
         return
 
     a.work.mkdir(parents=True, exist_ok=True)
@@ -165,9 +233,9 @@ def main() -> None:
     size = sum(p.stat().st_size for p in src.rglob("*.sens"))
     print(f"source: {a.scenes} scans x {a.frames} frames ({size / 2**30:.2f} GiB of .sens), frame-skip "
           f"{a.frame_skip}, output 320x240; {len(os.sched_getaffinity(0))} cores")
-    rows = [measure(name, src, a.work / "out", a.frame_skip) for name in APPROACHES]
+    rows = [measure(name, src, a.work / "out", a.frame_skip) for name in a.approaches or APPROACHES]
     long_src = make_source(a.work, 1, 2 * a.frames)
-    for name in ("dpr (1 worker)", "official, f.read"):
+    for name in ("dpr (1 worker)", "official, f.read") if not a.approaches else ():
         r = measure(name, long_src, a.work / "out", a.frame_skip)
         r["approach"] += f", one {2 * a.frames}-frame scan"
         rows.append(r)

@@ -10,6 +10,7 @@ Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware,
     demo_info(path, split)   the same build's task, control mode, robot, horizon, from its manifest alone
     make_state_env(task, control_mode, steps), check_task(task)   the simulator as RL experts see it
     check_action_size(env, n, where)   a policy's action width against an env's, before any rollout
+    ray_dataset(path, split)   a split as a Ray Data dataset, rows decoded by our decoders (the `.[ray]` extra)
     location(path_or_url)   one canonical spelling of a folder or URL (what --resume compares)
 """
 
@@ -21,6 +22,7 @@ _WHERE = {
     "bc_loader": ".bc", "DecodeError": "..shards.decode", "decode_member": "..shards.decode", "FinishViews": ".device",
     "OnlineObservations": ".online", "check_action_size": ".online", "check_task": ".online",
     "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardLoader": ".stream",
+    "ray_dataset": ".ray_data", "decode_sample": ".ray_data",
     "DemoTrajectories": ".trajectories", "DemoTrajectory": ".trajectories", "demo_trajectories": ".trajectories", "demo_info": ".trajectories",
 }
 
