@@ -18,6 +18,7 @@ sys.path.insert(0, str(REPO / "pipelines"))  # the reference port of ScanNet's r
 
 MS2_FILE = FIXTURES / "maniskill2" / "PickCube-v0.rgbd.pd_ee_delta_pose.h5"  # two cameras + depth, ManiSkill 2
 MS3_FILE = FIXTURES / "maniskill3" / "PickCube-v1.rgb.pd_ee_delta_pose.h5"  # one camera, ManiSkill 3 (runs here)
+MS3_PLAN = FIXTURES / "maniskill3" / "PickCube-v1.motionplanning.h5"  # no observations: replayed and rendered here
 SAMPLE_SCENES = {"scene0000_00": "train", "scene0011_00": "val"}
 SAMPLE_FRAMES = 22  # frame 20 has lost tracking (see dpr_data/scannet/sample.py)
 
@@ -69,19 +70,26 @@ def source_copy(sample_source, tmp_path) -> Path:
     return dst
 
 
-def _converted(file: Path, tmp_path_factory) -> Path:
+def _converted(file: Path, tmp_path_factory, **kw) -> Path:
     from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
 
     if not file.exists():
         pytest.skip(f"fixture missing: {file}")
     out = tmp_path_factory.mktemp("demos")
-    return out / convert_demos(ConvertDemosConfig(file=file, out=out, progress=False)).task
+    return out / convert_demos(ConvertDemosConfig(file=file, out=out, progress=False, **kw)).task
 
 
 @pytest.fixture(scope="session")
 def ms2_demos(tmp_path_factory) -> Path:
     """ManiSkill 2's PickCube-v0 file converted (read-only: copy it to damage it)."""
     return _converted(MS2_FILE, tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def ms3_plan_demos(tmp_path_factory) -> Path:
+    """ManiSkill 3's PickCube-v1 motion-planning file (no observations), its first trajectory replayed, rendered
+    and converted by one local process (read-only)."""
+    return _converted(MS3_PLAN, tmp_path_factory, count=1)
 
 
 @pytest.fixture(scope="session")

@@ -171,6 +171,21 @@ def _arg(value: Any) -> str:
     return shlex.quote(display_path(value) if isinstance(value, str) and os.path.isabs(value) else str(value))
 
 
+def _command_order(cls) -> list:
+    """The config's fields in the order a command spells them: a demos command's own options first (its task or
+    file, then --out), the shared output options (DemosOutput's) after them, as cards have always printed it
+    (card --check compares the words in order)."""
+    from ..maniskill.config import DemosOutput
+
+    fields = dataclasses.fields(cls)
+    if not issubclass(cls, DemosOutput):
+        return list(fields)
+    shared = {f.name for f in dataclasses.fields(DemosOutput)}
+    own = [f for f in fields if f.name not in shared]
+    rest = [f for f in fields if f.name in shared]
+    return own[:1] + [f for f in rest if f.name == "out"] + own[1:] + [f for f in rest if f.name != "out"]
+
+
 def equivalent_command(m: Manifest, out: Path) -> str | None:
     """The `dpr-data` command that rebuilds exactly this output: every option of the manifest's resolved config
     spelled out (defaults included, so the command does not change meaning when a default does)."""
@@ -179,7 +194,7 @@ def equivalent_command(m: Manifest, out: Path) -> str | None:
         return None
     cfg_out = out.parent if m.kind == DEMOS_KIND else out  # demos go to OUT/<task>
     words = ["dpr-data", sub]
-    for f in dataclasses.fields(cls):
+    for f in _command_order(cls):
         value = m.config.get(f.name, cfg_out.as_posix() if f.name == "out" else None)
         if value is None or (f.name not in m.config and f.name != "out"):
             continue

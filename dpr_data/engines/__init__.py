@@ -14,7 +14,8 @@ retries) comes back as `UnitLost`, which the builders report by name like a bad 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from contextlib import contextmanager
 from typing import Literal
 
@@ -71,3 +72,29 @@ def task_pool(engine: Engine, workers: int, initializer: Callable | None = None,
             yield pool
     else:
         raise EngineError(f"--engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+
+
+_END = object()
+
+
+def run_units(pool, fn: Callable, units: Iterable, args: Callable[[object], tuple], in_flight: int) -> Iterator[
+        tuple[object, Future]]:
+    """Submit `fn(*args(unit))` for each unit through `pool`, at most `in_flight` at once (the rest not yet
+    submitted, so an early stop leaves them undone), and yield (unit, future) as each finishes. Closing the
+    generator early (a break) cancels what is submitted and not yet running. (Not on an error: the local pool
+    then terminates its workers, and futures cancelled under it would trip concurrent.futures' manager thread.)"""
+    todo = iter(units)
+    running: dict[Future, object] = {}
+    try:
+        while True:
+            while len(running) < in_flight and (u := next(todo, _END)) is not _END:
+                running[pool.submit(fn, *args(u))] = u
+            if not running:
+                return
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for f in done:
+                yield running.pop(f), f
+    except GeneratorExit:  # the caller stopped early; on an error or Ctrl-C the pool itself ends its workers
+        for f in running:
+            f.cancel()
+        raise

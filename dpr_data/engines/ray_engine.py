@@ -125,13 +125,19 @@ class RayPool:
         except InvalidStateError:  # cancelled by the driver meanwhile
             pass
 
-    def cancel_all(self) -> None:
+    def cancel_all(self, timeout: float = 60.0) -> None:
+        """Cancel what is still queued or running and wait (up to `timeout`) until it has ended, so nothing of
+        it writes after the builder has moved on (a force-cancel is asynchronous)."""
+        refs = []
         for out, ref in list(self.refs.items()):
             out.cancel()
             try:
                 self.ray.cancel(ref, force=True)
+                refs.append(ref)
             except Exception:  # noqa: BLE001 - already finished or gone
                 pass
+        if refs:
+            self.ray.wait(refs, num_returns=len(refs), timeout=timeout)
 
 
 @contextmanager
@@ -145,11 +151,12 @@ def ray_session(workers: int, address: str | None) -> Iterator:
     address = address or os.environ.get("RAY_ADDRESS") or None
     if address:
         _check_answers(address)
+    # no address: a new local Ray ("local"; None would join one that `ray start` left running)
     kw = {} if address else {"num_cpus": workers or len(os.sched_getaffinity(0))}
     try:
         with _fd2_muted():  # Ray's C++ client logs each retry of an address that is not a Ray head to fd 2
-            ray.init(address=address, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False,
-                     **kw)
+            ray.init(address=address or "local", include_dashboard=False, logging_level=logging.WARNING,
+                     log_to_driver=False, **kw)
     except (ConnectionError, RuntimeError, ValueError) as e:
         raise EngineError(f"Ray at {address or 'a local instance'}: cannot start or connect "
                           f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None

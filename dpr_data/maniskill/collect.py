@@ -12,13 +12,12 @@ import json
 import logging
 import os
 import shutil
-from concurrent.futures import FIRST_COMPLETED, wait
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from ..engines import UnitLost, engine_session, task_pool
+from ..engines import UnitLost, engine_session, run_units, task_pool
 from ..errors import ConfigError, DprDataError
 from ..shards.manifest import Manifest, write_json_atomic, write_manifest
 from ..shards.output_dir import begin_output, commit_output
@@ -41,7 +40,8 @@ _INIT_ERROR: str | None = None
 def _init_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None:
     """Build the worker's envs; an error is kept and raised by its first attempt, so the main process reports
     it in one line (an initializer that raises only breaks the pool, and its message is lost)."""
-    global _INIT_ERROR
+    global _INIT_ERROR, _ENVS
+    _INIT_ERROR, _ENVS = None, None  # a reused worker (a Ray session's) starts from nothing of an earlier run
     try:
         _build_worker(cfg, lavapipe_threads)
     except Exception as e:  # noqa: BLE001 - any start-up failure (bad control mode, shader, policy) is reported
@@ -172,26 +172,17 @@ def _collect(cfg: CollectDemosConfig) -> Manifest:
     workers = min(cfg.workers, cap)
     with task_pool(cfg.engine, workers, initializer=_init_worker, initargs=(cfg, 1 if workers > 1 else None),
                    address=cfg.ray_address) as pool:
-        todo = iter(k for k in range(cap) if k not in done)
-        running = {}
-        while (wins := selected()) is None:
-            while len(running) < workers and (k := next(todo, None)) is not None:
-                running[pool.submit(_attempt, cfg, staging, k)] = k
-            if not running:
+        todo = [k for k in range(cap) if k not in done] if selected() is None else []
+        for k, f in run_units(pool, _attempt, todo, lambda k: (cfg, staging, k), workers):
+            try:
+                done[k] = f.result()
+            except UnitLost as e:  # its worker died on every retry: what is staged stays, a rerun resumes
+                raise CollectFailed(f"{cfg.task}: attempt {k} (seed {episode_seed(cfg.seed, k)}): {e}") from None
+            if done[k]["success"]:
+                bar.update()
+            bar.set_postfix(success_rate=f"{sum(r['success'] for r in done.values()) / len(done):.0%}")
+            if selected() is not None:  # the first N successes, every attempt before them done: the rest is moot
                 break
-            finished, _ = wait(running, return_when=FIRST_COMPLETED)
-            for f in finished:
-                k = running.pop(f)
-                try:
-                    done[k] = f.result()
-                except UnitLost as e:  # its worker died on every retry: what is staged stays, a rerun resumes
-                    raise CollectFailed(f"{cfg.task}: attempt {k} (seed {episode_seed(cfg.seed, k)}): {e}") from None
-                if done[k]["success"]:
-                    bar.update()
-                tried = len(done)
-                bar.set_postfix(success_rate=f"{sum(r['success'] for r in done.values()) / tried:.0%}")
-        for f in running:
-            f.cancel()
     bar.close()
     wins = selected() or []
     attempts = max(done) + 1 if done else 0

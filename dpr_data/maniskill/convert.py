@@ -12,9 +12,9 @@ Every trajectory of the file is kept (its success is recorded); trajectory ids a
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from collections.abc import Iterator
-from concurrent.futures import FIRST_COMPLETED, Future, wait
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -22,7 +22,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from ..engines import UnitLost, engine_session, task_pool
+from ..engines import UnitLost, engine_session, run_units, task_pool
 from ..errors import SourceError
 from ..shards.manifest import Manifest, write_manifest
 from ..shards.output_dir import begin_output, commit_output
@@ -178,7 +178,7 @@ def _convert(cfg: ConvertDemosConfig) -> Manifest:
 
 # --- one trajectory, in this process, a worker process or a Ray task ----------------------------------------
 
-_WORKER: dict = {}  # this process's open trajectory files and replay envs, kept between its units
+_WORKER: dict = {}  # this process's open trajectory file and replay envs, kept between the units of one run
 
 
 def _convert_one(cfg: ConvertDemosConfig, path: str, task: str, observed: bool, ep: dict,
@@ -186,10 +186,16 @@ def _convert_one(cfg: ConvertDemosConfig, path: str, task: str, observed: bool, 
     """Read (or replay and render) one trajectory of the file and stage it."""
     tid = int(ep["episode_id"])
     where = f"{path}:traj_{tid}"
-    h5 = _WORKER.get(("h5", path))
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        raise SourceError(f"{path}: cannot read ({e.strerror or e})") from None
+    key = ("h5", path, st.st_ino, st.st_mtime_ns)  # a file replaced since is opened again
+    h5 = _WORKER.get(key)
     if h5 is None:
+        _close_worker(keep_envs=True)
         try:
-            h5 = _WORKER[("h5", path)] = h5py.File(path, "r")
+            h5 = _WORKER[key] = h5py.File(path, "r")
         except OSError as e:
             raise SourceError(f"{path}: not a readable HDF5 file: {e}") from None
     g = h5[f"traj_{tid}"]
@@ -197,22 +203,31 @@ def _convert_one(cfg: ConvertDemosConfig, path: str, task: str, observed: bool, 
     if observed:
         traj = read_observed(g, task, episode_seed(ep), cfg.depth, where)
     else:
-        envs = _WORKER.get("envs")
+        env_key = (task, cfg.control_mode, cfg.image_size, cfg.depth, cfg.max_episode_steps)
+        envs = _WORKER.get("envs") if _WORKER.get("envs_key") == env_key else None
         if envs is None:
             from .rollout import RenderEnvs
 
+            _close_envs()
             envs = _WORKER["envs"] = RenderEnvs.create(task, cfg.control_mode, cfg.image_size, cfg.depth,
                                                        cfg.max_episode_steps)
+            _WORKER["envs_key"] = env_key
         action_space = envs.record.action_space
         actions = np.asarray(_need(g, "actions", where)[()], np.float32)
         traj = envs.render_joint_actions(actions, episode_seed(ep), source=where)
     return stage_trajectory(traj, tid, staging, f"traj-{tid:06d}", action_space)
 
 
-def _close_worker() -> None:
+def _close_envs() -> None:
     envs = _WORKER.pop("envs", None)
+    _WORKER.pop("envs_key", None)
     if envs is not None:
         envs.close()
+
+
+def _close_worker(keep_envs: bool = False) -> None:
+    if not keep_envs:
+        _close_envs()
     for k in [k for k in _WORKER if isinstance(k, tuple)]:
         _WORKER.pop(k).close()
 
@@ -224,29 +239,24 @@ def _convert_units(cfg: ConvertDemosConfig, h5: h5py.File, path: Path, task: str
     if not todo:
         return
     if cfg.engine == "local" and cfg.workers <= 1:
-        _WORKER[("h5", str(path))] = h5
+        _close_worker()
+        st = os.stat(path)
+        key = ("h5", str(path), st.st_ino, st.st_mtime_ns)
+        _WORKER[key] = h5  # the caller's open handle
         try:
             for ep in todo:
                 yield int(ep["episode_id"]), _convert_one(cfg, str(path), task, observed, ep, staging)
         finally:
-            _WORKER.pop(("h5", str(path)), None)  # the caller's handle: closed by the caller
+            _WORKER.pop(key, None)  # the caller's handle: closed by the caller
             _close_worker()
         return
     with task_pool(cfg.engine, min(cfg.workers, len(todo)), address=cfg.ray_address) as pool:
-        queue = iter(todo)
-        running: dict[Future, dict] = {}
-        while True:
-            while len(running) < 2 * pool.capacity and (ep := next(queue, None)) is not None:
-                running[pool.submit(_convert_one, cfg, str(path), task, observed, ep, staging)] = ep
-            if not running:
-                return
-            done, _ = wait(running, return_when=FIRST_COMPLETED)
-            for f in done:
-                ep = running.pop(f)
-                try:
-                    yield int(ep["episode_id"]), f.result()
-                except UnitLost as e:  # its worker died on every retry: what is staged stays, a rerun resumes
-                    raise SourceError(f"{path}:traj_{ep['episode_id']}: {e}") from None
+        for ep, f in run_units(pool, _convert_one, todo, lambda ep: (cfg, str(path), task, observed, ep, staging),
+                               2 * pool.capacity):
+            try:
+                yield int(ep["episode_id"]), f.result()
+            except UnitLost as e:  # its worker died on every retry: what is staged stays, a rerun resumes
+                raise SourceError(f"{path}:traj_{ep['episode_id']}: {e}") from None
 
 
 def _preflight(h5: h5py.File, episodes: list[dict], observed: bool, task: str, depth: bool, path: Path) -> None:

@@ -17,7 +17,6 @@ from __future__ import annotations
 import logging
 import shutil
 from collections import Counter, deque
-from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -27,7 +26,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from tqdm import tqdm
 
-from ..engines import UnitLost, engine_session, task_pool
+from ..engines import UnitLost, engine_session, run_units, task_pool
 from ..errors import DprDataError, ShardError, SourceError
 from ..shards.index import read_index, write_index
 from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, Manifest, SceneRecord, ShardRecord, write_manifest
@@ -158,22 +157,14 @@ def _run_tasks(tasks: list[ChunkTask], workers: int, engine: str = "local",
         yield from map(process_chunk, tasks)
         return
     # spawn: no fork of a process that has threads (tqdm, OpenCV); a Ctrl-C ends the workers quietly (engines/local.py)
+    # an interrupt or error ends the workers at once (task_pool), dropping what is queued
     with task_pool(engine, min(workers, len(tasks)), address=address) as pool:
-        todo = iter(tasks)
-        running: dict[Future, ChunkTask] = {}
-        while True:  # an interrupt or error ends the workers at once (task_pool), dropping what is queued
-            while len(running) < 4 * pool.capacity and (t := next(todo, None)) is not None:
-                running[pool.submit(process_chunk, t)] = t
-            if not running:
-                return
-            done, _ = wait(running, return_when=FIRST_COMPLETED)
-            for f in done:
-                t = running.pop(f)
-                try:
-                    yield f.result()
-                except UnitLost as e:
-                    yield ChunkResult(t.scene.scene_id, t.chunk, len(t.entries), status="error",
-                                      error=f"{t.scene.path} chunk {t.chunk}: {e}")
+        for t, f in run_units(pool, process_chunk, tasks, lambda t: (t,), 4 * pool.capacity):
+            try:
+                yield f.result()
+            except UnitLost as e:
+                yield ChunkResult(t.scene.scene_id, t.chunk, len(t.entries), status="error",
+                                  error=f"{t.scene.path} chunk {t.chunk}: {e}")
 
 
 # --- packing ----------------------------------------------------------------------------------------

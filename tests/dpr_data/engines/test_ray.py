@@ -21,7 +21,7 @@ from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
 from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
 from dpr_data.scannet.build import build_scannet
 from dpr_data.scannet.config import BuildScanNetConfig
-from tests.conftest import MS3_FILE, tree_bytes
+from tests.conftest import MS3_FILE, MS3_PLAN, tree_bytes
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -71,14 +71,18 @@ def test_build_scannet_on_ray_is_byte_identical_even_with_a_worker_killed_mid_ch
     local = build_scannet(BuildScanNetConfig(out=tmp_path / "local", **kw))
     killed: list[int] = []
 
-    def kill_one() -> None:  # the first Ray worker seen encoding a chunk is killed (SIGKILL)
+    def kill_one() -> None:  # the first of this session's Ray workers seen encoding a chunk is killed (SIGKILL)
         deadline = time.time() + 300
+        me = psutil.Process()
         while not killed and time.time() < deadline and not done.is_set():
-            for p in psutil.process_iter(["cmdline"]):
-                if p.info["cmdline"] and p.info["cmdline"][0].startswith("ray::process_chunk"):
-                    p.kill()
-                    killed.append(p.pid)
-                    break
+            for p in me.children(recursive=True):  # this test's Ray (started by the pytest process), no other
+                try:
+                    if p.cmdline()[:1] and p.cmdline()[0].startswith("ray::process_chunk"):
+                        p.kill()
+                        killed.append(p.pid)
+                        break
+                except psutil.Error:  # gone meanwhile
+                    continue
             time.sleep(0.005)
 
     done = threading.Event()
@@ -101,9 +105,13 @@ def test_collect_demos_on_ray_is_byte_identical(pickcube, tmp_path):
     assert tree_bytes(tmp_path / "PickCube-v1") == tree_bytes(ref)
 
 
-def test_convert_demos_on_ray_is_byte_identical(ms3_demos, tmp_path):
-    convert_demos(ConvertDemosConfig(file=MS3_FILE, out=tmp_path, workers=2, engine="ray", progress=False))
-    assert tree_bytes(tmp_path / ms3_demos.name) == tree_bytes(ms3_demos)
+def test_convert_demos_on_ray_is_byte_identical(ms3_demos, ms3_plan_demos, tmp_path):
+    """Both paths: a file with observations (read in the tasks), and a motion-planning file without (replayed and
+    rendered in the tasks' own envs)."""
+    convert_demos(ConvertDemosConfig(file=MS3_FILE, out=tmp_path / "a", workers=2, engine="ray", progress=False))
+    assert tree_bytes(tmp_path / "a" / ms3_demos.name) == tree_bytes(ms3_demos)
+    convert_demos(ConvertDemosConfig(file=MS3_PLAN, out=tmp_path / "b", count=1, engine="ray", progress=False))
+    assert tree_bytes(tmp_path / "b" / ms3_plan_demos.name) == tree_bytes(ms3_plan_demos)
 
 
 def test_ray_missing_or_an_address_that_does_not_answer_is_one_line_and_nothing_is_written(sample_source, tmp_path,

@@ -112,7 +112,7 @@ def test_stack_cube_has_both_views_its_goal_and_depth_when_asked(tmp_path):
     assert b["images"].shape[1] == 4  # RGB + depth channel for the rgbd variant
 
 
-@pytest.mark.slow  # 80 s; the same worker_pool's Ctrl-C is tested in make test by build-scannet's and test_workers.py
+@pytest.mark.slow  # 80 s; the same worker_pool's Ctrl-C is tested in make test by build-scannet's and engines/test_local.py
 def test_ctrl_c_mid_collection_is_one_line_and_a_rerun_resumes_to_the_same_bytes(pickcube, tmp_path):
     """Ctrl-C while collecting with 2 workers: one line, every worker ended; resumed with 1 worker, the output is
     byte-identical to the uninterrupted run."""

@@ -17,6 +17,7 @@ import webdataset as wds
 from dpr_data.errors import SourceError
 from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
 from dpr_data.shards.decode import decode_member
+from dpr_data.shards.manifest import read_manifest
 from dpr_data.shards.verify import verify
 from tests.conftest import FIXTURES
 
@@ -76,9 +77,9 @@ def test_fixtures_convert_exactly(fixture, cams, depth, tmp_path):
     assert set(stats["proprio"]) == set(groups) and len(stats["action"]["mean"]) == 7
 
 
-def test_obsless_motion_planning_file_is_replayed_and_rendered(tmp_path):
-    m = convert(MS3_PLAN, tmp_path, count=1)
-    task_dir = tmp_path / m.task
+def test_obsless_motion_planning_file_is_replayed_and_rendered(ms3_plan_demos):
+    task_dir = ms3_plan_demos
+    m = read_manifest(task_dir)
     assert verify(task_dir).ok and m.cameras == ["base_camera", "hand_camera"] and m.successes == 1
     got = samples(task_dir)
     first = got["000000/0000"]
