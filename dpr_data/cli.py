@@ -22,9 +22,10 @@ from tyro.conf import Positional, subcommand
 
 from .command import cli_main, error_line
 from .errors import ConfigError, DprDataError
-from .loaders.doctor import BenchLoader
+from .loaders.bench_config import BenchLoader
 from .maniskill.config import CollectDemosConfig, ConvertDemosConfig
 from .scannet.config import BuildScanNetConfig
+from .storage import as_path
 
 
 @dataclass(frozen=True)
@@ -43,8 +44,8 @@ class MakeSample:
 class Verify:
     """Re-hash every shard against the manifest, decode every sample, check the counts."""
 
-    out: Positional[Path]
-    """A folder written by a dpr-data build."""
+    out: Positional[str]
+    """A folder written by a dpr-data build, or its URL (s3://...)."""
 
 
 @dataclass(frozen=True)
@@ -130,7 +131,7 @@ def run(cmd) -> int:
             from .maniskill.convert import convert_demos as run_demos
         m = run_demos(cmd)
         extra = m.model_extra
-        print(f"{Path(cmd.out) / extra['task']}: " + ", ".join(f"{s} {r.num_samples} steps" for s, r in m.splits.items())
+        print(f"{as_path(cmd.out) / extra['task']}: " + ", ".join(f"{s} {r.num_samples} steps" for s, r in m.splits.items())
               + f"; {extra['trajectories']} trajectories, success rate {extra['success_rate']:.0%}")
         return 0
     if isinstance(cmd, BenchLoader):

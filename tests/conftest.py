@@ -164,3 +164,46 @@ def ctrl_c(proc, deadline_s: float = 60) -> tuple[int, list[str], list[int]]:
             break
         time.sleep(0.1)
     return proc.returncode, err.strip().splitlines(), alive
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """A local S3 (moto's server, the real protocol over HTTP) that s3fs, botocore and spawned worker processes
+    reach through AWS_ENDPOINT_URL; test credentials in the environment. Yields the endpoint URL."""
+    import logging
+
+    pytest.importorskip("s3fs")
+    from moto.server import ThreadedMotoServer
+
+    logging.getLogger("werkzeug").setLevel(logging.ERROR)
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=int(free_port()), verbose=False)
+    server.start()
+    host, port = server.get_host_and_port()
+    env = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1",
+           "AWS_ENDPOINT_URL": f"http://{host}:{port}", "AWS_SHARED_CREDENTIALS_FILE": "/nonexistent",
+           "AWS_CONFIG_FILE": "/nonexistent"}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield env["AWS_ENDPOINT_URL"]
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+        server.stop()
+
+
+@pytest.fixture
+def s3_bucket(s3_server, request):
+    """A fresh bucket on the local S3: its name."""
+    import re
+    import uuid
+
+    import s3fs
+
+    s3fs.S3FileSystem.clear_instance_cache()
+    name = (re.sub(r"[^a-z0-9-]", "-", request.node.name.lower())[:40].strip("-") + "-" + uuid.uuid4().hex[:8])
+    s3fs.S3FileSystem().mkdir(name)
+    return name

@@ -59,7 +59,8 @@ class Feature:
 def display_path(p: str | os.PathLike) -> str:
     """A path as a card shows it: exactly as the manifest records it (absolute, resolved when built), so the card,
     the manifest and `--check` from any working directory agree on where the data came from."""
-    return Path(p).as_posix()
+    s = str(p) if hasattr(p, "protocol") else os.fspath(p)
+    return s if "://" in s else Path(s).as_posix()  # a URL as it is (a Path would fold its "//")
 
 
 def shard_pattern(paths: list[str]) -> list[str]:

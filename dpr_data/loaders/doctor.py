@@ -13,42 +13,14 @@ import os
 import tarfile
 import threading
 import time
-from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 import psutil
-from tyro.conf import Positional
 
 from ..shards.decode import DecodeError, decode_member
+from .bench_config import BenchLoader  # noqa: F401  (the options, light for the CLI)
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class BenchLoader:
-    """Measure a loader on a dpr-data output: samples/s, time to first batch, time per stage, peak RSS."""
-
-    path: Positional[str]
-    """A build-scannet output (kind pretrain) or a demos task folder OUT/<task> (kind bc): a folder or an
-    fsspec URL."""
-    kind: Literal["pretrain", "bc"] = "pretrain"
-    """Which stream to measure."""
-    split: str = "train"
-    """Split to read."""
-    workers: int = 2
-    """DataLoader worker processes."""
-    batch_size: int = 64
-    """Samples per batch."""
-    resolution: int = 224
-    """Pretrain crop size."""
-    batches: int = 20
-    """Batches to time (at most one epoch); at least 2 (the first is timed apart)."""
-
-    def __post_init__(self) -> None:
-        for name, low in (("workers", 0), ("batch_size", 1), ("resolution", 32), ("batches", 2)):
-            if getattr(self, name) < low:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(self, name)}")
 
 
 class _PeakRSS:

@@ -16,6 +16,7 @@ from typing import IO
 
 from ..errors import DprDataError
 from ..shards.manifest import MANIFEST_NAME, Manifest, parse_manifest
+from ..storage import location  # noqa: F401  (re-exported: loaders.root.location)
 
 KINDS = {"scannet": "ScanNet shards (dpr-data build-scannet)",
          "maniskill-demos": "ManiSkill demos (dpr-data collect-demos / convert-demos)"}
@@ -26,23 +27,6 @@ def check_kind(manifest, kind: str | None, root) -> None:
     if kind is not None and manifest.kind != kind:
         got = KINDS.get(manifest.kind, f"a {manifest.kind!r} build")
         raise DprDataError(f"{root}: holds {got}, not {KINDS.get(kind, kind)}")
-
-
-def location(path: str | os.PathLike) -> str:
-    """A folder or fsspec URL in one canonical form, to tell whether two spellings name the same place: a local
-    path made absolute and resolved (symlinks, `..`, the working directory), `file://` URLs as local paths, other
-    URLs with the scheme lower-cased and a trailing slash removed (inside an object store's key every character
-    counts)."""
-    s = os.fspath(path)
-    if "://" in s:
-        from fsspec.core import split_protocol
-
-        protocol, rest = split_protocol(s)
-        protocol = (protocol or "").lower()
-        if protocol not in ("file", "local"):
-            return f"{protocol}://" + rest.rstrip("/")  # "a//b" and "a/b" are different object-store keys
-        s = rest
-    return str(Path(s).expanduser().resolve())
 
 
 class ShardRoot:

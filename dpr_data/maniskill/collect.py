@@ -18,9 +18,10 @@ import numpy as np
 from tqdm import tqdm
 
 from ..engines import UnitLost, engine_session, run_units, task_pool
-from ..errors import ConfigError, DprDataError
+from ..errors import ConfigError, DprDataError, OutputError
 from ..shards.manifest import Manifest, write_json_atomic, write_manifest
 from ..shards.output_dir import begin_output, commit_output
+from ..storage import as_path
 from .config import CollectDemosConfig
 from .output import KIND, STAGING, StagedTrajectory, clear_task_output, stage_trajectory, write_task_output
 
@@ -146,9 +147,10 @@ def _collect(cfg: CollectDemosConfig) -> Manifest:
 
         if cfg.task not in solutions():
             raise ConfigError(f"--expert motion-planning has no solution for {cfg.task} (it has: {', '.join(solutions())})")
-    final = Path(cfg.out) / cfg.task
+    final = as_path(cfg.out, OutputError) / cfg.task  # a folder, or a URL published to when complete
     old, out = begin_output(final, KIND, cfg.output_config(), cfg.overwrite, clear_task_output)  # out: final or staging
     if old is not None and old.complete:
+        commit_output(out, final, clear_task_output)  # a URL's publish finished if it was cut short
         return old
     staging = out / STAGING
     write_manifest(out, Manifest(kind=KIND, config=cfg.output_config()))  # the options, so a rerun resumes

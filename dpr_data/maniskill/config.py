@@ -4,12 +4,12 @@ h5py or torch). Both write the same BC shards through the same output options (`
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Literal
 
 from tyro.conf import Positional
 
 from ..errors import ConfigError
+from ..storage import check_in_process, location
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -17,8 +17,9 @@ class DemosOutput:
     """Where and how a demos build writes, and where its units run (none of it changes what is written except
     the shard limits)."""
 
-    out: Path
-    """Output folder; the task's shards go to OUT/<task>/."""
+    out: str
+    """Output folder; the task's shards go to OUT/<task>/. A URL (s3://...): built in a local work folder
+    ($DPR_WORK_DIR, default ~/.cache/dpr/outputs) and published there when complete."""
     workers: int = 1
     """Worker processes, or Ray tasks at once (ManiSkill on CPU runs one env per process). The output is the same
     whatever this is."""
@@ -110,8 +111,8 @@ class CollectDemosConfig(DemosOutput):
 class ConvertDemosConfig(DemosOutput):
     """Convert a ManiSkill 2 or 3 trajectory file (.h5 with its .json) into BC shards."""
 
-    file: Positional[Path]
-    """The .h5 trajectory file; its .json must lie beside it."""
+    file: Positional[str]
+    """The .h5 trajectory file; its .json must lie beside it. A path or an fsspec URL (s3://...)."""
     control_mode: str = "pd_ee_delta_pose"
     """For files without observations (replayed here): control mode of the recorded actions."""
     image_size: int = 128
@@ -128,9 +129,11 @@ class ConvertDemosConfig(DemosOutput):
     def __post_init__(self) -> None:
         if self.count < 0:
             raise ConfigError(f"--count must be >= 0, got {self.count}")
+        if why := check_in_process(self.file, self.workers, self.engine, "FILE"):
+            raise ConfigError(why)
         self._check_positive("image_size", "max_episode_steps")
 
     def output_config(self) -> dict:
         d = super().output_config()
-        d["file"] = str(Path(self.file).resolve())
+        d["file"] = location(self.file)
         return d

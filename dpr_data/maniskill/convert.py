@@ -12,7 +12,6 @@ Every trajectory of the file is kept (its success is recorded); trajectory ids a
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -23,9 +22,10 @@ import numpy as np
 from tqdm import tqdm
 
 from ..engines import UnitLost, engine_session, run_units, task_pool
-from ..errors import SourceError
+from ..errors import OutputError, SourceError
 from ..shards.manifest import Manifest, write_manifest
 from ..shards.output_dir import begin_output, commit_output
+from ..storage import as_path, identity, is_url, location, open_cached, storage_errors
 from .config import ConvertDemosConfig
 from .crosscheck import check_file, episode_seed
 from .observations import camera_images, proprio_groups, task_goal
@@ -107,10 +107,29 @@ def convert_demos(cfg: ConvertDemosConfig) -> Manifest:
         return _convert(cfg)
 
 
+def _open_h5(path) -> h5py.File:
+    """The trajectory file, local or on a store (read by cached ranges: HDF5 makes many small reads)."""
+    try:
+        with storage_errors(str(path), SourceError, "cannot read"):
+            return h5py.File(open_cached(path) if is_url(path) else path, "r")
+    except OSError as e:
+        raise SourceError(f"{path}: not a readable HDF5 file: {e}") from None
+
+
+def _file_key(path) -> tuple:
+    """The open file's key in _WORKER: a file replaced since is opened again."""
+    try:
+        with storage_errors(str(path), SourceError, "cannot read"):
+            return ("h5", str(path), *identity(path))
+    except OSError as e:
+        raise SourceError(f"{path}: cannot read ({e.strerror or e})") from None
+
+
 def _convert(cfg: ConvertDemosConfig) -> Manifest:
-    path = Path(cfg.file)
-    if not path.is_file():
-        raise SourceError(f"{path}: missing")
+    path = as_path(cfg.file, SourceError)  # a local file, or a URL (see dpr_data.storage)
+    with storage_errors(str(path), SourceError, "cannot read"):
+        if not path.is_file():
+            raise SourceError(f"{path}: missing")
     with _reading(path):  # a damaged file raises anything from h5py or the json's values: one line
         env_info, episodes = _episodes(path)
         if cfg.count:
@@ -119,10 +138,7 @@ def _convert(cfg: ConvertDemosConfig) -> Manifest:
         if not task:
             raise SourceError(f"{path.with_suffix('.json')}: env_info has no env_id")
         file_mode = env_info.get("env_kwargs", {}).get("control_mode") or (episodes[0].get("control_mode") if episodes else None)
-    try:
-        h5 = h5py.File(path, "r")
-    except OSError as e:
-        raise SourceError(f"{path}: not a readable HDF5 file: {e}") from None
+    h5 = _open_h5(path)
     with h5:
         with _reading(path):
             missing = [f"traj_{ep['episode_id']}" for ep in episodes if f"traj_{ep['episode_id']}" not in h5]
@@ -139,9 +155,10 @@ def _convert(cfg: ConvertDemosConfig) -> Manifest:
                                   f"files (motion planning) are replayed here")
             control_mode = file_mode if observed else cfg.control_mode
             _preflight(h5, episodes, observed, task, cfg.depth, path)
-        final = Path(cfg.out) / task
+        final = as_path(cfg.out, OutputError) / task  # a folder, or a URL published to when complete
         old, out = begin_output(final, KIND, cfg.output_config(), cfg.overwrite, clear_task_output)  # out: final or staging
         if old is not None and old.complete:
+            commit_output(out, final, clear_task_output)  # a URL's publish finished if it was cut short
             return old
         write_manifest(out, Manifest(kind=KIND, config=cfg.output_config()))
         staging = out / STAGING
@@ -168,7 +185,7 @@ def _convert(cfg: ConvertDemosConfig) -> Manifest:
                               max(s.length for s in staged)),
         robot=robot, expert=f"file:{path.name}", attempts=len(staged), trajectories=len(staged), successes=sum(s.success for s in staged),
         success_rate=sum(s.success for s in staged) / len(staged),
-        source=f"{path.resolve()} ({'observations from the file' if observed else 'replayed and rendered by dpr'})",
+        source=f"{location(path)} ({'observations from the file' if observed else 'replayed and rendered by dpr'})",
     )
     manifest = write_task_output(out, task, staged, cfg.seed, cfg.shard_max_samples, cfg.shard_max_bytes, manifest)
     shutil.rmtree(staging, ignore_errors=True)
@@ -186,18 +203,11 @@ def _convert_one(cfg: ConvertDemosConfig, path: str, task: str, observed: bool, 
     """Read (or replay and render) one trajectory of the file and stage it."""
     tid = int(ep["episode_id"])
     where = f"{path}:traj_{tid}"
-    try:
-        st = os.stat(path)
-    except OSError as e:
-        raise SourceError(f"{path}: cannot read ({e.strerror or e})") from None
-    key = ("h5", path, st.st_ino, st.st_mtime_ns)  # a file replaced since is opened again
+    key = _file_key(as_path(path))
     h5 = _WORKER.get(key)
     if h5 is None:
         _close_worker(keep_envs=True)
-        try:
-            h5 = _WORKER[key] = h5py.File(path, "r")
-        except OSError as e:
-            raise SourceError(f"{path}: not a readable HDF5 file: {e}") from None
+        h5 = _WORKER[key] = _open_h5(as_path(path))
     g = h5[f"traj_{tid}"]
     action_space = None
     if observed:
@@ -240,8 +250,7 @@ def _convert_units(cfg: ConvertDemosConfig, h5: h5py.File, path: Path, task: str
         return
     if cfg.engine == "local" and cfg.workers <= 1:
         _close_worker()
-        st = os.stat(path)
-        key = ("h5", str(path), st.st_ino, st.st_mtime_ns)
+        key = _file_key(path)
         _WORKER[key] = h5  # the caller's open handle
         try:
             for ep in todo:

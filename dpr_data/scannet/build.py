@@ -27,12 +27,13 @@ import pyarrow.compute as pc
 from tqdm import tqdm
 
 from ..engines import UnitLost, engine_session, run_units, task_pool
-from ..errors import DprDataError, ShardError, SourceError
+from ..errors import DprDataError, OutputError, ShardError, SourceError
 from ..shards.index import read_index, write_index
 from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, Manifest, SceneRecord, ShardRecord, write_manifest
 from ..shards.output_dir import begin_output, commit_output
 from ..shards.pack import SplitPacker
 from ..shards.verify import sha256_file
+from ..storage import as_path
 from .config import BuildScanNetConfig
 from .frames import INDEX_SCHEMA, ChunkResult, ChunkTask, EncodeOptions, load_staged, process_chunk
 from .source import SceneSource, find_scenes, open_scan
@@ -212,7 +213,7 @@ def build_scannet(cfg: BuildScanNetConfig) -> BuildReport:
 
 
 def _build(cfg: BuildScanNetConfig) -> BuildReport:
-    final = Path(cfg.out)
+    final = as_path(cfg.out, OutputError)  # a folder, or a URL published to when complete
     scenes = find_scenes(cfg.source)
     old, out = prepare_output(final, cfg)  # out: where this run writes (final, or its --overwrite staging)
     opts = EncodeOptions(cfg.out_size, cfg.jpeg_quality, cfg.max_invalid_depth)
@@ -244,6 +245,7 @@ def _build(cfg: BuildScanNetConfig) -> BuildReport:
                 manifest.scenes[p.source.scene_id] = p.record
     errors: list[str] = []
     if all(s in kept for s in SPLITS):
+        commit_output(out, final, _clear_output)  # nothing locally; a URL's publish finished if it was cut short
         return BuildReport(final, old, errors, up_to_date=True)
     write_manifest(out, manifest)  # records the options now, so a killed build is resumed, not refused
 

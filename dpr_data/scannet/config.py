@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import os
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Literal
 
 from tyro.conf import Positional
 
 from ..errors import ConfigError
+from ..storage import check_in_process, location
 from .splits import SPLITS
 
 
@@ -17,10 +17,12 @@ from .splits import SPLITS
 class BuildScanNetConfig:
     """Turn a ScanNet download (or scans exported by ScanNet's reader) into WebDataset shards of aligned RGB + depth."""
 
-    source: Positional[Path]
-    """ScanNet root: SOURCE/scans/<scene>/<scene>.sens (and SOURCE/scans_test/); exported scene folders also work."""
-    out: Positional[Path]
-    """Output folder: manifest.json, index.parquet, <split>/scannet-<split>-NNNNNN.tar."""
+    source: Positional[str]
+    """ScanNet root: SOURCE/scans/<scene>/<scene>.sens (and SOURCE/scans_test/); exported scene folders also work.
+    A folder or an fsspec URL (s3://bucket/scannet, gs://..., file://...); a .sens on a store is read by ranges."""
+    out: Positional[str]
+    """Output folder: manifest.json, index.parquet, <split>/scannet-<split>-NNNNNN.tar. A URL (s3://...): built in
+    a local work folder ($DPR_WORK_DIR, default ~/.cache/dpr/outputs) and published there when complete."""
     frame_skip: int = 10
     """Keep frames 0, k, 2k, ... of each scan (10: about 240K frames over ScanNet)."""
     max_invalid_depth: float = 0.5
@@ -68,6 +70,8 @@ class BuildScanNetConfig:
             raise ConfigError("--shard-max-samples and --shard-max-bytes must be positive")
         if self.workers < 0:
             raise ConfigError(f"--workers must be >= 0, got {self.workers}")
+        if why := check_in_process(self.source, self.workers, self.engine, "SOURCE"):
+            raise ConfigError(why)
 
     @property
     def out_size(self) -> tuple[int, int]:
@@ -88,5 +92,5 @@ class BuildScanNetConfig:
         d = asdict(self)
         for k in ("out", "workers", "engine", "ray_address", "on_error", "overwrite", "progress"):
             d.pop(k)
-        d["source"] = str(Path(self.source).resolve())
+        d["source"] = location(self.source)
         return d

@@ -10,6 +10,7 @@ The exporter records neither timestamps nor depth_shift: timestamps are None and
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
@@ -17,6 +18,7 @@ import cv2
 import numpy as np
 
 from ..errors import SourceError
+from ..storage import as_path, describe, is_url, storage_errors
 from .sens import FrameEntry, RawFrame, SensHeader
 
 EXPORTED_DEPTH_SHIFT = 1000.0
@@ -24,9 +26,11 @@ EXPORTED_DEPTH_SHIFT = 1000.0
 
 def _load_matrix(path: Path) -> np.ndarray:
     try:
-        m = np.loadtxt(path, dtype=np.float64)
-    except OSError:
+        m = np.loadtxt(io.StringIO(path.read_text()), dtype=np.float64, ndmin=2)
+    except FileNotFoundError:
         raise SourceError(f"{path}: missing") from None
+    except UnicodeDecodeError as e:
+        raise SourceError(f"{path}: not a matrix of numbers: {e}") from None
     except ValueError as e:
         raise SourceError(f"{path}: not a matrix of numbers: {e}") from None
     if m.shape != (4, 4):
@@ -35,7 +39,11 @@ def _load_matrix(path: Path) -> np.ndarray:
 
 
 def _image_size(path: Path, flags: int) -> tuple[int, int]:
-    img = cv2.imread(str(path), flags)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise SourceError(f"{path}: missing") from None
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if img is None:
         raise SourceError(f"{path}: cannot decode image")
     return img.shape[1], img.shape[0]
@@ -49,11 +57,17 @@ class ExportedScanReader:
     """Reads one exported scene folder lazily, with SensReader's interface (header, index, read)."""
 
     def __init__(self, scene_dir: str | os.PathLike):
-        self.path = Path(scene_dir)
+        self.path = as_path(scene_dir, SourceError)
+        with storage_errors(str(self.path), SourceError):
+            self._open()
+
+    def _open(self) -> None:
         color_dir = self.path / "color"
         try:
-            names = os.listdir(color_dir)
+            names = [p.name for p in color_dir.iterdir()]
         except OSError as e:
+            if is_url(color_dir):
+                raise
             raise SourceError(f"{color_dir}: cannot list: {e.strerror}") from None
         indices = sorted(int(n[:-4]) for n in names if n.endswith(".jpg") and n[:-4].isdigit())
         if not indices:
@@ -95,6 +109,10 @@ class ExportedScanReader:
         pass
 
     def index(self, frame_skip: int = 1) -> list[FrameEntry]:
+        with storage_errors(str(self.path), SourceError, "cannot read"):
+            return self._index(frame_skip)
+
+    def _index(self, frame_skip: int) -> list[FrameEntry]:
         entries = []
         for i in (i for i in self._indices if i % frame_skip == 0):
             pose = _load_matrix(self.path / "pose" / f"{i}.txt").astype(np.float32)
@@ -108,5 +126,7 @@ class ExportedScanReader:
             try:
                 data.append(p.read_bytes())
             except OSError as e:
+                if is_url(p):
+                    raise SourceError(f"{p}: cannot read: {describe(e)}") from None
                 raise SourceError(f"{p}: cannot read: {e.strerror}") from None
         return RawFrame(entry, data[0], data[1])

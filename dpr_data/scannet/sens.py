@@ -17,7 +17,6 @@ and frames skipped by a frame-skip are never read.
 
 from __future__ import annotations
 
-import os
 import struct
 import zlib
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ import numpy as np
 
 from ..errors import SourceError, UnsupportedFormatError
 from ..quiet import c_stderr
+from ..storage import as_path, is_url, open_ranged, storage_errors
 
 SENS_VERSION = 4
 COLOR_COMPRESSION = {-1: "unknown", 0: "raw", 1: "png", 2: "jpeg"}
@@ -87,8 +87,8 @@ def _read_exact(f: BinaryIO, n: int, path: Path, what: str) -> bytes:
     return data
 
 
-def read_header(f: BinaryIO, path: Path) -> SensHeader:
-    """Read and check the header at the start of an open .sens file."""
+def read_header(f: BinaryIO, path: Path, file_size: int) -> SensHeader:
+    """Read and check the header at the start of an open .sens file of `file_size` bytes."""
     (version,) = struct.unpack("<I", _read_exact(f, 4, path, "the header"))
     if version != SENS_VERSION:
         raise UnsupportedFormatError(f"{path}: .sens format version {version}, expected {SENS_VERSION}")
@@ -104,7 +104,7 @@ def read_header(f: BinaryIO, path: Path) -> SensHeader:
         raise SourceError(f"{path}: corrupt header: image sizes colour {cw}x{ch}, depth {dw}x{dh}")
     if not (np.isfinite(shift) and shift > 0):
         raise SourceError(f"{path}: corrupt header: depth_shift {shift}")
-    rest = os.fstat(f.fileno()).st_size - f.tell()
+    rest = file_size - f.tell()
     if n > rest // _FRAME_HEADER.size:
         raise SourceError(f"{path}: truncated, or its frame count is damaged: the header claims {n} frames, the "
                           f"{rest} bytes after it hold at most {rest // _FRAME_HEADER.size} frame records")
@@ -130,14 +130,20 @@ def read_header(f: BinaryIO, path: Path) -> SensHeader:
 class SensReader:
     """Reads one .sens file lazily. Use as a context manager; `frames()` walks frame headers only."""
 
-    def __init__(self, path: str | os.PathLike):
-        self.path = Path(path)
-        try:
-            self._f: BinaryIO = open(self.path, "rb", buffering=0)
-        except OSError as e:
-            raise SourceError(f"{self.path}: cannot open: {e.strerror}") from None
-        self.file_size = os.fstat(self._f.fileno()).st_size
-        self.header = read_header(self._f, self.path)
+    def __init__(self, path):
+        """`path`: a local path or a URL (see dpr_data.storage); on a store, only the headers and the payloads
+        read are fetched, by range."""
+        self.path = as_path(path, SourceError)
+        with storage_errors(str(self.path), SourceError, "cannot open"):
+            try:
+                self.file_size = self.path.stat().st_size
+                self._f: BinaryIO = open_ranged(self.path, self.file_size)
+            except OSError as e:
+                if is_url(self.path):
+                    raise
+                raise SourceError(f"{self.path}: cannot open: {e.strerror}") from None
+        with storage_errors(str(self.path), SourceError, "cannot read"):
+            self.header = read_header(self._f, self.path, self.file_size)
         self._index: list[FrameEntry] | None = None
 
     def close(self) -> None:
@@ -156,45 +162,50 @@ class SensReader:
         the frame before anything is decoded.
         """
         if self._index is None:
-            entries = []
-            pos = self.header.frames_offset
-            h = self.header  # twice the raw size (and 64 KiB of headers): no codec's output is larger
-            max_color = 2 * h.color_width * h.color_height * 3 + 65536
-            max_depth = 2 * h.depth_width * h.depth_height * 2 + 65536
-            for i in range(self.header.num_frames):
-                self._f.seek(pos)
-                raw = self._f.read(_FRAME_HEADER.size)
-                if len(raw) != _FRAME_HEADER.size:
-                    raise SourceError(
-                        f"{self.path}: truncated at frame {i}: the header claims {self.header.num_frames} frames, "
-                        f"the file ends after {i} (a truncated file or a damaged frame count)"
-                    )
-                vals = _FRAME_HEADER.unpack(raw)
-                ts_c, ts_d, c_size, d_size = vals[16:]
-                start = pos + _FRAME_HEADER.size
-                left = self.file_size - start
-                if c_size > max_color or d_size > max_depth:
-                    raise SourceError(
-                        f"{self.path}: corrupt frame header {i}: it claims a {c_size}-byte colour and a {d_size}-byte "
-                        f"depth payload, more than any encoding of a {h.color_width}x{h.color_height} frame "
-                        f"({max_color}) and a {h.depth_width}x{h.depth_height} depth ({max_depth}) takes"
-                    )
-                if c_size + d_size > left:
-                    raise SourceError(
-                        f"{self.path}: truncated at frame {i}: its payload ({c_size}+{d_size} bytes) runs past the "
-                        f"end of the file ({left} bytes left)"
-                    )
-                pose = np.array(vals[:16], dtype=np.float32).reshape(4, 4)
-                entries.append(FrameEntry(i, pose, ts_c, ts_d, start, c_size, d_size))
-                pos = start + c_size + d_size
-            self._index = entries
+            with storage_errors(str(self.path), SourceError, "cannot read"):
+                self._index = self._walk()
         return self._index[::frame_skip]
+
+    def _walk(self) -> list[FrameEntry]:
+        entries = []
+        pos = self.header.frames_offset
+        h = self.header  # twice the raw size (and 64 KiB of headers): no codec's output is larger
+        max_color = 2 * h.color_width * h.color_height * 3 + 65536
+        max_depth = 2 * h.depth_width * h.depth_height * 2 + 65536
+        for i in range(self.header.num_frames):
+            self._f.seek(pos)
+            raw = self._f.read(_FRAME_HEADER.size)
+            if len(raw) != _FRAME_HEADER.size:
+                raise SourceError(
+                    f"{self.path}: truncated at frame {i}: the header claims {self.header.num_frames} frames, "
+                    f"the file ends after {i} (a truncated file or a damaged frame count)"
+                )
+            vals = _FRAME_HEADER.unpack(raw)
+            ts_c, ts_d, c_size, d_size = vals[16:]
+            start = pos + _FRAME_HEADER.size
+            left = self.file_size - start
+            if c_size > max_color or d_size > max_depth:
+                raise SourceError(
+                    f"{self.path}: corrupt frame header {i}: it claims a {c_size}-byte colour and a {d_size}-byte "
+                    f"depth payload, more than any encoding of a {h.color_width}x{h.color_height} frame "
+                    f"({max_color}) and a {h.depth_width}x{h.depth_height} depth ({max_depth}) takes"
+                )
+            if c_size + d_size > left:
+                raise SourceError(
+                    f"{self.path}: truncated at frame {i}: its payload ({c_size}+{d_size} bytes) runs past the "
+                    f"end of the file ({left} bytes left)"
+                )
+            pose = np.array(vals[:16], dtype=np.float32).reshape(4, 4)
+            entries.append(FrameEntry(i, pose, ts_c, ts_d, start, c_size, d_size))
+            pos = start + c_size + d_size
+        return entries
 
     def read(self, entry: FrameEntry) -> RawFrame:
         """Read one frame's payloads (one seek, one read)."""
-        self._f.seek(entry.color_offset)
         n = entry.color_size + entry.depth_size
-        data = self._f.read(n)
+        with storage_errors(str(self.path), SourceError, f"cannot read frame {entry.index}"):
+            self._f.seek(entry.color_offset)
+            data = self._f.read(n)
         if len(data) != n:
             raise SourceError(f"{self.path}: truncated at frame {entry.index}: payload cut short")
         return RawFrame(entry, data[: entry.color_size], data[entry.color_size :])

@@ -2,7 +2,7 @@
 
 Accepted layouts: ScanNet's download (`SOURCE/scans/<scene>/<scene>.sens`, plus `SOURCE/scans_test/`),
 the same with scene folders exported by ScanNet's reader (color/, depth/, pose/, intrinsic/), or a
-folder that directly holds scene folders.
+folder that directly holds scene folders. SOURCE may be a URL (s3://bucket/scannet, ...: see dpr_data.storage).
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Literal
 
 from ..errors import SourceError
+from ..storage import as_path, storage_errors
 from .exported import ExportedScanReader, is_exported_scan
 from .sens import SensReader
 
@@ -22,7 +23,7 @@ SCAN_FOLDERS = ("scans", "scans_test")
 @dataclass(frozen=True)
 class SceneSource:
     scene_id: str
-    path: Path  # the .sens file, or the exported scene folder
+    path: Path  # the .sens file, or the exported scene folder (a UPath when the source is a URL)
     kind: Literal["sens", "exported", "missing"]
 
 
@@ -37,15 +38,16 @@ def _scene_source(d: Path) -> SceneSource:
 
 def find_scenes(root: str | os.PathLike) -> list[SceneSource]:
     """Every scene folder under the source, sorted by scene id."""
-    root = Path(root)
-    if not root.is_dir():
-        raise SourceError(f"{root}: source folder does not exist")
-    parents = [root / s for s in SCAN_FOLDERS if (root / s).is_dir()] or [root]
-    scenes = {}
-    for parent in parents:
-        for d in sorted(parent.iterdir()):
-            if d.is_dir() and d.name.startswith("scene"):
-                scenes.setdefault(d.name, _scene_source(d))
+    root = as_path(root, SourceError)
+    with storage_errors(str(root), SourceError, "cannot list"):
+        if not root.is_dir():
+            raise SourceError(f"{root}: source folder does not exist")
+        parents = [root / s for s in SCAN_FOLDERS if (root / s).is_dir()] or [root]
+        scenes = {}
+        for parent in parents:
+            for d in sorted(parent.iterdir(), key=lambda p: p.name):
+                if d.name.startswith("scene") and d.is_dir():
+                    scenes.setdefault(d.name, _scene_source(d))
     if not scenes:
         raise SourceError(f"{root}: no scene folders (expected {root}/scans/<scene_id>/<scene_id>.sens)")
     return [scenes[k] for k in sorted(scenes)]

@@ -13,6 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import ShardError
+from ..storage import as_path, is_url
 from .manifest import INDEX_NAME
 
 
@@ -26,8 +27,11 @@ def write_index(out: str | os.PathLike, table: pa.Table) -> Path:
 
 
 def read_index(out: str | os.PathLike) -> pa.Table:
-    path = Path(out) / INDEX_NAME
+    path = as_path(out, ShardError) / INDEX_NAME
     try:
+        if is_url(path):  # pyarrow reads a file object from any store
+            with path.open("rb") as f:
+                return pq.read_table(f)
         return pq.read_table(path)
     except FileNotFoundError:
         raise ShardError(f"{path}: missing") from None

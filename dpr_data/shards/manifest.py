@@ -93,7 +93,9 @@ def write_manifest(out: Path, manifest: Manifest) -> None:
 
 def read_manifest(out: str | os.PathLike) -> Manifest:
     """Read and validate OUT/manifest.json; one-line ShardError naming the file on anything wrong."""
-    path = Path(out) / MANIFEST_NAME
+    from ..storage import as_path
+
+    path = as_path(out, ShardError) / MANIFEST_NAME
     try:
         text = path.read_text()
     except FileNotFoundError:

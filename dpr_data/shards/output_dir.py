@@ -7,6 +7,9 @@ only what a build writes is removed (the caller's `clear`), never the user's oth
 `commit_output`): the new build is made in a staging folder inside OUT (`OUT/.overwrite/`), resumable there,
 and swapped in only once complete. A failed or interrupted overwrite leaves the previous build byte-identical;
 a swap interrupted at any point is finished by the next run.
+
+OUT may be a URL (s3://, gs://, memory://, ...): the build is then made in a local work folder and published
+to the store when complete (dpr_data.shards.remote); `begin_output` checks the store before anything is built.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..errors import OutputError, ShardError
+from ..storage import is_url
 from .manifest import MANIFEST_NAME, Manifest, read_manifest
 
 
@@ -72,11 +76,17 @@ def overwrite_staging(out: Path) -> Path:
     return Path(out).absolute() / OVERWRITE
 
 
-def begin_output(out: Path, kind: str, config: dict, overwrite: bool,
+def begin_output(out, kind: str, config: dict, overwrite: bool,
                  clear: Callable[[Path], None]) -> tuple[Manifest | None, Path]:
     """(manifest of an earlier build to resume or None, the folder to build in). That folder is OUT itself, or,
     when --overwrite would replace a different build, the staging folder (see the module doc); pass it to
     commit_output once the build is complete."""
+    if is_url(out):  # checked (reachable, writable, nothing else there) before anything is built, then built locally
+        from .remote import RemoteOutput
+
+        remote = RemoteOutput(out)
+        remote.preflight(kind, config, overwrite)
+        return begin_output(remote.work, kind, config, False, clear)
     out = Path(out)
     stage = overwrite_staging(out)
     if stage.is_dir():
@@ -103,11 +113,18 @@ def begin_output(out: Path, kind: str, config: dict, overwrite: bool,
     return prepare_output(out, kind, config, overwrite, clear), out
 
 
-def commit_output(target: Path, out: Path, clear: Callable[[Path], None]) -> None:
+def commit_output(target: Path, out, clear: Callable[[Path], None]) -> None:
     """Swap a complete staged build into OUT (nothing to do when it was built in OUT itself). Restartable at any
     point: a marker says the swap has begun (a rerun finishes it), the previous build's files are removed (only
     what a build writes: `clear`, repeated until a second marker says it is done, so no stale shard survives), then
     the new files are moved in with the manifest last and the staging folder removed."""
+    if is_url(out):  # complete in the local work folder: published to the store (the manifest last)
+        from .remote import RemoteOutput
+
+        remote = RemoteOutput(out)
+        commit_output(target, remote.work, clear)
+        remote.publish()
+        return
     target, out = Path(target), Path(out)
     if target.absolute() == out.absolute():
         return

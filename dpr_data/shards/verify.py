@@ -7,12 +7,12 @@ import os
 import tarfile
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from tqdm import tqdm
 
 from ..errors import ShardError
 from ..shards.decode import DecodeError, decode_member
+from ..storage import as_path
 from .index import read_index
 from .manifest import read_manifest
 from .writer import iter_tar_samples
@@ -20,7 +20,7 @@ from .writer import iter_tar_samples
 
 def sha256_file(path: str | os.PathLike, block: int = 1 << 20) -> str:
     h = hashlib.sha256()
-    with open(path, "rb") as f:
+    with as_path(path).open("rb") as f:
         while chunk := f.read(block):
             h.update(chunk)
     return h.hexdigest()
@@ -55,8 +55,9 @@ def _check_sample(key: str, members: dict[str, bytes]) -> list[str]:
 
 
 def verify(out: str | os.PathLike, progress: bool = False) -> VerifyReport:
-    """Check OUT against its manifest and index; each problem is one line naming the shard (and key)."""
-    out = Path(out)
+    """Check OUT (a folder or a URL) against its manifest and index; each problem is one line naming the shard (and
+    key)."""
+    out = as_path(out, ShardError)
     manifest = read_manifest(out)
     report = VerifyReport()
     if not manifest.complete:

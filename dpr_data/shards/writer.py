@@ -164,8 +164,9 @@ class ShardWriter:
 
 
 def iter_tar_samples(path: str | os.PathLike) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """Read back samples (key, {ext: data}) from a tar this module wrote, in order."""
-    with tarfile.open(path, mode="r:") as tar:
+    """Read back samples (key, {ext: data}) from a tar this module wrote, in order (a local path or a UPath)."""
+    with path.open("rb") if hasattr(path, "protocol") else open(path, "rb") as f, \
+            tarfile.open(fileobj=f, mode="r:") as tar:
         key, members = None, {}
         for info in tar:
             if not info.isfile():
