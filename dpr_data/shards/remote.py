@@ -80,13 +80,17 @@ class RemoteOutput:
             raise OutputError(f"{self.url}: built with other options ({what}); pass --overwrite to replace it")
         ours = {f"{self.root}/{MANIFEST_NAME}", f"{self.root}/{PROBE}"}
         others = [p for p in listed if p.rstrip("/") not in ours and not _hidden(p)]
-        if old is None and others and not overwrite and not self.ledger_path.exists():  # not our publish cut short
+        ledger = self._ledger()
+        if old is None and others and not overwrite and ledger["done"]:  # not a publish of ours cut short
             raise OutputError(f"{self.url}: not empty and holds no {MANIFEST_NAME}; choose an empty location or pass "
                               f"--overwrite")
         with self._errors("cannot write (a probe object)"):
             self.fs.pipe_file(f"{self.root}/{PROBE}", b"")
             self.fs.rm_file(f"{self.root}/{PROBE}")
-        if (self.work / MANIFEST_NAME).exists():  # the local copy of another build for this URL: only a cache
+        if old is not None and (old.kind, old.config) != (kind, config):  # --overwrite: this build may replace it
+            ledger["replace"] = _manifest_id(old)
+            self._record(ledger)
+        if self.work.exists():  # the local copy of another build for this URL (or a half-removed one): only a cache
             try:
                 local = read_manifest(self.work)
             except ShardError:
@@ -95,12 +99,14 @@ class RemoteOutput:
                 shutil.rmtree(self.work)
 
     def _ledger(self) -> dict:
-        """{files: {rel: sha256 moved into place}, sent: {temporary: sha256 checked}, stale: [old shards to remove]}"""
+        """{files: {rel: sha256 moved into place}, sent: {temporary: sha256 checked}, stale: [files to remove],
+        done: the last publish ended with its manifest, replace: id of the store's manifest --overwrite allowed}"""
         try:
             d = json.loads(self.ledger_path.read_text())
-            return {"files": dict(d["files"]), "sent": dict(d["sent"]), "stale": list(d["stale"])}
+            return {"files": dict(d["files"]), "sent": dict(d["sent"]), "stale": list(d["stale"]),
+                    "done": bool(d["done"]), "replace": d.get("replace")}
         except (OSError, ValueError, KeyError, TypeError):
-            return {"files": {}, "sent": {}, "stale": []}
+            return {"files": {}, "sent": {}, "stale": [], "done": True, "replace": None}
 
     def _record(self, ledger: dict) -> None:
         self.ledger_path.parent.mkdir(parents=True, exist_ok=True)
@@ -118,6 +124,11 @@ class RemoteOutput:
         sha = {f: expected.get(f) or _sha256(self.work / f) for f in files}
         ledger = self._ledger()
         old = self.remote_manifest()
+        if old is not None and (old.kind, old.config) != (m.kind, m.config) and _manifest_id(old) != ledger["replace"]:
+            raise OutputError(f"{self.url}: now holds another build (written since this build began); pass "
+                              f"--overwrite to replace it")
+        # what an earlier publish here put in place and this build lacks: to remove before the manifest lands
+        ledger["stale"] = sorted(set(ledger["stale"]) | (set(ledger["files"]) - set(files)))
         if old is not None and old != m:  # another build there: what the ledger says is in place may be gone
             ledger["files"] = {}
         with self._errors("cannot list"):  # one listing: a file counts as in place only if it is there, whole
@@ -128,6 +139,7 @@ class RemoteOutput:
             return 0
         if old is not None and old != m:  # its shards that this build lacks, kept in the ledger past the manifest
             ledger["stale"] = sorted(set(ledger["stale"]) | {s.path for r in old.splits.values() for s in r.shards})
+        ledger["done"] = False
         self._record(ledger)  # from here a store without a manifest is our publish under way
         tmp = {f: _tmp_name(f, sha[f]) for f in todo}
         sent = 0
@@ -141,15 +153,17 @@ class RemoteOutput:
             if old is not None and old != m:  # no manifest claims the files while they are replaced
                 self.fs.rm_file(f"{self.root}/{MANIFEST_NAME}")
             for f in todo:
-                if f == MANIFEST_NAME:
-                    for rel in sorted(set(ledger["stale"]) - set(expected)):  # the old build's extra shards
+                if f == MANIFEST_NAME:  # the old build's extra files, and temporaries of an earlier try
+                    for rel in sorted(set(ledger["stale"]) - set(files)) + sorted(set(ledger["sent"]) - set(tmp.values())):
                         if self._exists(rel):
                             self.fs.rm_file(f"{self.root}/{rel}")
+                        ledger["sent"].pop(rel, None)
+                        ledger["files"].pop(rel, None)
                 self.fs.mv(f"{self.root}/{tmp[f]}", f"{self.root}/{f}")
                 ledger["sent"].pop(tmp[f], None)
                 ledger["files"][f] = sha[f]
                 if f == MANIFEST_NAME:
-                    ledger["stale"] = []
+                    ledger.update(stale=[], done=True, replace=None)
                 self._record(ledger)
         return sent
 
@@ -175,6 +189,10 @@ class RemoteOutput:
                 self.fs.rm_file(dst)
             raise OutputError(f"{src}: sha256 differs from the {'manifest' if from_manifest else 'file read before'}'s; "
                               f"run `dpr-data verify {self.work}`; nothing at {self.url} was replaced")
+
+
+def _manifest_id(m: Manifest) -> str:
+    return hashlib.sha256(m.model_dump_json().encode()).hexdigest()
 
 
 def _tmp_name(rel: str, sha: str) -> str:

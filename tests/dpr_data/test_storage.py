@@ -259,3 +259,30 @@ def test_bad_urls_are_one_line(sample_source, s3_bucket, read_only_http, tmp_pat
         assert "gs://bucket/shards" in line and "gcsfs" in line
     line = _one_line(_cli("build-scannet", "memory://x/scannet", str(out), "--no-progress"))
     assert "memory://x/scannet: a memory:// store lives in this process only" in line
+
+
+def test_an_overwrite_killed_midway_then_rerun_with_the_first_options_leaves_no_file_of_the_second(
+        sample_source, tmp_path, monkeypatch):
+    from fsspec.implementations.memory import MemoryFileSystem
+
+    url = memory_url("shards")
+    build(sample_source, url, frame_skip=4, shard_max_samples=2)  # X: fewer shards
+    restore = _dies_after(monkeypatch, MemoryFileSystem, "mv", 5)  # Y's index and first train shards moved in
+    with pytest.raises(KeyboardInterrupt):
+        build(sample_source, url, frame_skip=2, shard_max_samples=2, overwrite=True)  # Y: more shards
+    restore()
+    build(sample_source, url, frame_skip=4, shard_max_samples=2)  # X again: our publish under way, no --overwrite
+    build(sample_source, tmp_path / "x", frame_skip=4, shard_max_samples=2)
+    assert remote_tree(url, hidden=True) == tree_bytes(tmp_path / "x")  # none of Y's extra shards, no temporary
+
+
+def test_a_store_that_changed_since_the_build_began_is_not_replaced(sample_source, tmp_path):
+    url = memory_url("shards")
+    remote = RemoteOutput(url)
+    build(sample_source, tmp_path / "other", frame_skip=4)
+    upload(tmp_path / "other", url)  # another machine published a build of other options after our preflight
+    remote.work.mkdir(parents=True)
+    build(sample_source, remote.work)  # our build, complete in the work folder
+    with pytest.raises(OutputError, match="now holds another build"):
+        remote.publish()
+    assert remote_tree(url) == tree_bytes(tmp_path / "other")

@@ -92,14 +92,27 @@ def test_recorded_actions_replayed_from_the_seed_succeed_and_proprio_equals_the_
     env.close()
 
 
-def test_stack_cube_has_both_views_its_goal_and_depth_when_asked(tmp_path):
-    """One collection (they cost 30 s each): StackCube's two views and goal, and the depth members of --depth."""
-    from dpr_data.loaders import bc_loader
+def test_stack_cube_has_both_views_its_goal_and_depth_when_asked(tmp_path, monkeypatch):
+    """One collection (they cost 30 s each): StackCube's two views and goal, and the depth members of --depth; its OUT
+    on a store (memory://), so collect-demos' publish is tested too: the store holds the local build's files."""
+    import uuid
 
-    m = collect_demos(CollectDemosConfig(task="StackCube-v1", out=tmp_path, num_trajectories=1, workers=1, depth=True,
+    from dpr_data.loaders import bc_loader
+    from dpr_data.shards.remote import RemoteOutput
+    from tests.conftest import tree_bytes
+
+    monkeypatch.setenv("DPR_WORK_DIR", str(tmp_path / "work"))
+    out = f"memory://dpr-test-{uuid.uuid4().hex[:8]}/demos"
+    m = collect_demos(CollectDemosConfig(task="StackCube-v1", out=out, num_trajectories=1, workers=1, depth=True,
                                          progress=False))
-    task_dir = tmp_path / "StackCube-v1"
-    assert verify(task_dir).ok and m.cameras == ["base_camera", "hand_camera"] and m.model_extra["depth"]
+    task_dir = RemoteOutput(f"{out}/StackCube-v1").work  # the local copy the build was made in
+    assert verify(f"{out}/StackCube-v1").ok and m.cameras == ["base_camera", "hand_camera"] and m.model_extra["depth"]
+    import fsspec
+
+    fs = fsspec.filesystem("memory")
+    root = out[len("memory://"):] if out[len("memory://"):].startswith("/") else "/" + out[len("memory://"):]
+    stored = {p[len(root) + len("/StackCube-v1/"):]: fs.cat_file(p) for p in fs.find(f"{root}/StackCube-v1")}
+    assert stored == tree_bytes(task_dir)
     s = task_samples(task_dir)["000000/0000"]
     goal = decode_member("npy", s["goal.npy"])
     assert goal.shape == (3,) and 0.03 < goal[2] < 0.07  # on top of cube B, resting on the table
