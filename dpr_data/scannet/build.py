@@ -33,7 +33,7 @@ from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, Manifest, SceneRecord, 
 from ..shards.output_dir import begin_output, commit_output
 from ..shards.pack import SplitPacker
 from ..shards.verify import sha256_file
-from ..storage import as_path
+from ..storage import as_path, is_url
 from .config import BuildScanNetConfig
 from .frames import INDEX_SCHEMA, ChunkResult, ChunkTask, EncodeOptions, load_staged, process_chunk
 from .source import SceneSource, find_scenes, open_scan
@@ -147,6 +147,22 @@ def _plan_scene(src: SceneSource, split: str, cfg: BuildScanNetConfig, out: Path
     return plan
 
 
+PLAN_THREADS = 32  # scans planned at once from a store: each header walk is one range request per frame
+
+
+def _plan_scenes(todo: list[tuple[SceneSource, str]], cfg: BuildScanNetConfig, out: Path,
+                 opts: EncodeOptions) -> list[ScenePlan]:
+    """Every scene's plan, in order. From a store, the header walks (latency-bound) run in threads, PLAN_THREADS
+    scans at once, with a progress bar; locally, one after another (each is a few milliseconds)."""
+    if not is_url(cfg.source) or len(todo) <= 1:
+        return [_plan_scene(src, split, cfg, out, opts) for src, split in todo]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(min(PLAN_THREADS, len(todo))) as pool:
+        return list(tqdm(pool.map(lambda t: _plan_scene(t[0], t[1], cfg, out, opts), todo), total=len(todo),
+                         unit="scan", desc="build-scannet: frame headers", disable=not cfg.progress))
+
+
 def _run_tasks(tasks: list[ChunkTask], workers: int, engine: str = "local",
                address: str | None = None) -> Iterator[ChunkResult]:
     """Results as they finish: in this process (local engine, one worker), worker processes or Ray tasks. A chunk
@@ -237,12 +253,10 @@ def _build(cfg: BuildScanNetConfig) -> BuildReport:
                 manifest.splits[split] = old.splits[split]
                 manifest.scenes.update({k: old.scenes[k] for k in old_ids})
 
-    plans: dict[str, deque[ScenePlan]] = {}
-    for split in SPLITS:
-        if split not in kept:
-            plans[split] = deque(_plan_scene(s, split, cfg, out, opts) for s in wanted[split])
-            for p in plans[split]:
-                manifest.scenes[p.source.scene_id] = p.record
+    plans: dict[str, deque[ScenePlan]] = {split: deque() for split in SPLITS if split not in kept}
+    for p in _plan_scenes([(s, split) for split in plans for s in wanted[split]], cfg, out, opts):
+        plans[p.record.split].append(p)
+        manifest.scenes[p.source.scene_id] = p.record
     errors: list[str] = []
     if all(s in kept for s in SPLITS):
         commit_output(out, final, _clear_output)  # nothing locally; a URL's publish finished if it was cut short
