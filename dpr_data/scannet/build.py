@@ -14,8 +14,11 @@ missing and packs again, producing the same bytes. Staging is removed once a bui
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import shutil
+import zipfile
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,9 +36,10 @@ from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, Manifest, SceneRecord, 
 from ..shards.output_dir import begin_output, commit_output
 from ..shards.pack import SplitPacker
 from ..shards.verify import sha256_file
-from ..storage import as_path, is_url
+from ..storage import as_path, identity, is_url, storage_errors
 from .config import BuildScanNetConfig
 from .frames import INDEX_SCHEMA, ChunkResult, ChunkTask, EncodeOptions, load_staged, process_chunk
+from .sens import FrameEntry
 from .source import SceneSource, find_scenes, open_scan
 from .splits import SPLITS, keep_fraction, split_of
 
@@ -133,7 +137,10 @@ def _plan_scene(src: SceneSource, split: str, cfg: BuildScanNetConfig, out: Path
                                   f"(supported: {', '.join(sorted(SUPPORTED_DEPTH - {'png_ushort'}))})")
             if h.color_compression not in SUPPORTED_COLOR:
                 raise SourceError(f"{src.path}: colour compression '{h.color_compression}' is not supported")
-            entries = reader.index(cfg.frame_skip)
+            if is_url(src.path) and src.kind == "sens":  # a walk of a store is minutes: kept for a rerun
+                entries = _cached_index(reader, out / STAGING / src.scene_id / "frames.npz")[::cfg.frame_skip]
+            else:
+                entries = reader.index(cfg.frame_skip)
     except SourceError as e:
         plan.record.status, plan.record.error = "error", str(e)
         return plan
@@ -145,6 +152,32 @@ def _plan_scene(src: SceneSource, split: str, cfg: BuildScanNetConfig, out: Path
         plan.tasks.append(ChunkTask(src, split, i, tuple(good[start:start + CHUNK_FRAMES]),
                                     out / STAGING / src.scene_id / f"{i:05d}.tar", opts))
     return plan
+
+
+def _cached_index(reader, path: Path) -> list[FrameEntry]:
+    """Every frame header of a scan on a store, walked once per build: saved beside the build's staged chunks
+    (removed with them when the build completes), reloaded by a rerun while the object is the same (size, ETag)."""
+    with storage_errors(str(reader.path), SourceError, "cannot read"):
+        ident = np.frombuffer(json.dumps(identity(reader.path), default=str).encode(), np.uint8)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if z["identity"].tobytes() == ident.tobytes():
+                poses, ints = z["poses"], z["ints"]
+                return [FrameEntry(int(i[0]), poses[k], None if i[1] < 0 else int(i[1]), None if i[2] < 0 else int(i[2]),
+                                   int(i[3]), int(i[4]), int(i[5])) for k, i in enumerate(ints)]
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        pass
+    entries = reader.index(1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, identity=ident, poses=np.stack([e.camera_to_world for e in entries]).astype(np.float32)
+                 if entries else np.zeros((0, 4, 4), np.float32),
+                 ints=np.array([[e.index, -1 if e.timestamp_color is None else e.timestamp_color,
+                                 -1 if e.timestamp_depth is None else e.timestamp_depth, e.color_offset, e.color_size,
+                                 e.depth_size] for e in entries], np.int64).reshape(-1, 6))
+    os.replace(tmp, path)
+    return entries
 
 
 PLAN_THREADS = 32  # scans planned at once from a store: each header walk is one range request per frame

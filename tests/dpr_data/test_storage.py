@@ -15,6 +15,7 @@ import uuid
 from pathlib import Path
 
 import fsspec
+import numpy as np
 import pytest
 
 from dpr_data.errors import OutputError, SourceError
@@ -286,3 +287,33 @@ def test_a_store_that_changed_since_the_build_began_is_not_replaced(sample_sourc
     with pytest.raises(OutputError, match="now holds another build"):
         remote.publish()
     assert remote_tree(url) == tree_bytes(tmp_path / "other")
+
+
+def test_a_scans_frame_headers_are_walked_once_per_build(sample_source, tmp_path, monkeypatch):
+    from dpr_data.scannet import build as build_mod
+
+    sens = next(sample_source.rglob("*.sens"))
+    url = f"{memory_url('scan')}/{sens.name}"
+    fs, path = fsspec.core.url_to_fs(url)
+    fs.pipe_file(path, sens.read_bytes())
+    with SensReader(sens) as r:
+        want = r.index(1)
+    walks = []
+    real_walk = SensReader._walk
+    monkeypatch.setattr(SensReader, "_walk", lambda self: (walks.append(1), real_walk(self))[1])
+    cache = tmp_path / "staging" / "frames.npz"
+    with SensReader(url) as r:
+        first = build_mod._cached_index(r, cache)
+    with SensReader(url) as r:  # a rerun: the saved headers, no walk
+        again = build_mod._cached_index(r, cache)
+    assert len(walks) == 1 and cache.is_file()
+    for got in (first, again):
+        assert [(e.index, e.timestamp_color, e.timestamp_depth, e.color_offset, e.color_size, e.depth_size)
+                for e in got] == [(e.index, e.timestamp_color, e.timestamp_depth, e.color_offset, e.color_size,
+                                   e.depth_size) for e in want]
+        assert all((a.camera_to_world == b.camera_to_world).all() or not np.isfinite(b.camera_to_world).all()
+                   for a, b in zip(got, want))
+    fs.pipe_file(path, sens.read_bytes())  # the object replaced: walked again
+    with SensReader(url) as r:
+        build_mod._cached_index(r, cache)
+    assert len(walks) == 2
