@@ -30,6 +30,7 @@ from pathlib import Path
 from ..errors import OutputError, ShardError
 from ..storage import as_path, location, storage_errors
 from .manifest import MANIFEST_NAME, Manifest, parse_manifest, read_manifest, write_json_atomic
+from .verify import sha256_file
 
 PROBE = ".dpr-write-probe"
 BLOCK = 1 << 20
@@ -121,7 +122,7 @@ class RemoteOutput:
         files = sorted(p.relative_to(self.work).as_posix() for p in self.work.rglob("*")
                        if p.is_file() and not any(part.startswith(".") for part in p.relative_to(self.work).parts))
         files = [f for f in files if f != MANIFEST_NAME] + [MANIFEST_NAME]  # the manifest last
-        sha = {f: expected.get(f) or _sha256(self.work / f) for f in files}
+        sha = {f: expected.get(f) or sha256_file(self.work / f) for f in files}
         ledger = self._ledger()
         old = self.remote_manifest()
         if old is not None and (old.kind, old.config) != (m.kind, m.config) and _manifest_id(old) != ledger["replace"]:
@@ -203,10 +204,3 @@ def _tmp_name(rel: str, sha: str) -> str:
 def _hidden(p: str) -> bool:
     return p.rstrip("/").rsplit("/", 1)[-1].startswith(".")
 
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(BLOCK):
-            h.update(chunk)
-    return h.hexdigest()
