@@ -24,7 +24,8 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(BIN)/ruff check dpr_data dpr_models pipelines tests
-	$(BIN)/python -m pytest -q -rs --durations=15   # -rs: say why anything was skipped (a missing ../shared)
+	@# -n auto: one pytest worker per core, each test file whole on one (tests/conftest.py groups them)
+	$(BIN)/python -m pytest -q -rs --durations=15 -n auto --dist loadgroup   # -rs: say why anything was skipped
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow

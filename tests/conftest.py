@@ -16,11 +16,27 @@ FIXTURES = SHARED / "fixtures"
 SCANNET_FIXTURE = FIXTURES / "scannet" / "scans" / "scene0707_00"
 sys.path.insert(0, str(REPO / "pipelines"))  # the reference port of ScanNet's reader
 
+# One forkserver forks every worker process of the session (dpr_data.engines.local): the simulator and the
+# modules its workers run imported there once, whichever test starts it first
+from dpr_data.engines.local import SIMULATOR, preload  # noqa: E402
+
+preload(SIMULATOR, "dpr_data.maniskill.collect", "dpr_data.maniskill.convert", "dpr_models.rl.envs",
+        "dpr_models.bc.evaluate")
+
 MS2_FILE = FIXTURES / "maniskill2" / "PickCube-v0.rgbd.pd_ee_delta_pose.h5"  # two cameras + depth, ManiSkill 2
 MS3_FILE = FIXTURES / "maniskill3" / "PickCube-v1.rgb.pd_ee_delta_pose.h5"  # one camera, ManiSkill 3 (runs here)
 MS3_PLAN = FIXTURES / "maniskill3" / "PickCube-v1.motionplanning.h5"  # no observations: replayed and rendered here
 SAMPLE_SCENES = {"scene0000_00": "train", "scene0011_00": "val"}
 SAMPLE_FRAMES = 22  # frame 20 has lost tracking (see dpr_data/scannet/sample.py)
+
+
+def pytest_collection_modifyitems(items):
+    """Under pytest-xdist (`make test`: --dist loadgroup) each file's tests run on one worker, as --dist loadfile
+    would place them, so its module fixtures are built once; the files that use the session's local Ray share one
+    worker, so no two Rays start at once on the machine."""
+    for item in items:
+        group = "ray" if "ray_local" in item.fixturenames else item.nodeid.split("::")[0]
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 def free_port() -> str:
@@ -30,6 +46,27 @@ def free_port() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return str(s.getsockname()[1])
+
+
+def built_once(tmp_path_factory, name: str, build) -> Path:
+    """The folder of a read-only session fixture, `build(folder)` run once per test session: under pytest-xdist
+    the first worker to ask builds it (under a file lock) and the others wait and reuse it, rather than each
+    worker building its own."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        folder = tmp_path_factory.mktemp(name)
+        build(folder)
+        return folder
+    from filelock import FileLock
+
+    folder = tmp_path_factory.getbasetemp().parent / name  # the run's temp root, shared by its workers
+    done = folder.with_name(f"{name}.done")
+    with FileLock(f"{folder}.lock"):
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)  # a worker that failed half-way: built again
+            folder.mkdir()
+            build(folder)
+            done.touch()
+    return folder
 
 
 @pytest.fixture(scope="session")
@@ -45,9 +82,8 @@ def sample_source(tmp_path_factory) -> Path:
     """A two-scene ScanNet-layout source (train + val), JPEG 1296x968 colour, zlib 640x480 depth."""
     from dpr_data.scannet.sample import make_sample
 
-    root = tmp_path_factory.mktemp("sample") / "source"
-    make_sample(root, frames=SAMPLE_FRAMES, scenes=SAMPLE_SCENES, progress=False)
-    return root
+    return built_once(tmp_path_factory, "sample", lambda d: make_sample(d / "source", frames=SAMPLE_FRAMES,
+                      scenes=SAMPLE_SCENES, progress=False)) / "source"
 
 
 @pytest.fixture(scope="session")
@@ -57,9 +93,8 @@ def shards_skip2(sample_source, tmp_path_factory) -> Path:
     from dpr_data.scannet.build import build_scannet
     from dpr_data.scannet.config import BuildScanNetConfig
 
-    out = tmp_path_factory.mktemp("skip2") / "shards"
-    build_scannet(BuildScanNetConfig(source=sample_source, out=out, frame_skip=2, workers=1, progress=False))
-    return out
+    return built_once(tmp_path_factory, "skip2", lambda d: build_scannet(BuildScanNetConfig(
+        source=sample_source, out=d / "shards", frame_skip=2, workers=1, progress=False))) / "shards"
 
 
 @pytest.fixture
@@ -70,42 +105,45 @@ def source_copy(sample_source, tmp_path) -> Path:
     return dst
 
 
-def _converted(file: Path, tmp_path_factory, **kw) -> Path:
+def _converted(file: Path, tmp_path_factory, name: str, **kw) -> Path:
+    """The task folder of `file` converted (a manifest.json beside its splits)."""
     from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
 
     if not file.exists():
         pytest.skip(f"fixture missing: {file}")
-    out = tmp_path_factory.mktemp("demos")
-    return out / convert_demos(ConvertDemosConfig(file=file, out=out, progress=False, **kw)).task
+    out = built_once(tmp_path_factory, name, lambda d: convert_demos(ConvertDemosConfig(file=file, out=d,
+                     progress=False, **kw)))
+    return next(p for p in sorted(out.iterdir()) if (p / "manifest.json").is_file())
 
 
 @pytest.fixture(scope="session")
 def ms2_demos(tmp_path_factory) -> Path:
     """ManiSkill 2's PickCube-v0 file converted (read-only: copy it to damage it)."""
-    return _converted(MS2_FILE, tmp_path_factory)
+    return _converted(MS2_FILE, tmp_path_factory, "ms2-demos")
 
 
 @pytest.fixture(scope="session")
 def ms3_plan_demos(tmp_path_factory) -> Path:
     """ManiSkill 3's PickCube-v1 motion-planning file (no observations), its first trajectory replayed, rendered
     and converted by one local process (read-only)."""
-    return _converted(MS3_PLAN, tmp_path_factory, count=1)
+    return _converted(MS3_PLAN, tmp_path_factory, "ms3-plan-demos", count=1)
 
 
 @pytest.fixture(scope="session")
 def ms3_demos(tmp_path_factory) -> Path:
     """ManiSkill 3's PickCube-v1 replay file converted (read-only: copy it to damage it)."""
-    return _converted(MS3_FILE, tmp_path_factory)
+    return _converted(MS3_FILE, tmp_path_factory, "ms3-demos")
 
 
 @pytest.fixture(scope="session")
 def pickcube(tmp_path_factory):
     """3 motion-planned PickCube-v1 trajectories, collected with one local worker: (task folder, manifest)."""
     from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
+    from dpr_data.shards.manifest import read_manifest
 
-    out = tmp_path_factory.mktemp("collect")
-    m = collect_demos(CollectDemosConfig(task="PickCube-v1", out=out, num_trajectories=3, workers=1, progress=False))
-    return out / "PickCube-v1", m
+    out = built_once(tmp_path_factory, "collect", lambda d: collect_demos(CollectDemosConfig(
+        task="PickCube-v1", out=d, num_trajectories=3, workers=1, progress=False)))
+    return out / "PickCube-v1", read_manifest(out / "PickCube-v1")
 
 
 @pytest.fixture(scope="session")

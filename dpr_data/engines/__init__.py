@@ -50,19 +50,20 @@ def engine_session(engine: Engine, workers: int = 0, address: str | None = None)
 
 @contextmanager
 def task_pool(engine: Engine, workers: int, initializer: Callable | None = None, initargs: tuple = (),
-              address: str | None = None) -> Iterator:
+              address: str | None = None, preload: tuple[str, ...] = ()) -> Iterator:
     """A pool with `submit(fn, *args) -> Future` and `capacity`, the units it runs at once: `workers`, or with 0
     every core (local) or every CPU of the cluster (ray). See the module doc.
     `initializer(*initargs)` runs once in each worker process before its first unit (the local engine's
     processes, or each Ray worker process that picks up a unit). `address`: the Ray cluster (else RAY_ADDRESS,
-    else a local Ray started for the run with `workers` CPUs); ignored by the local engine."""
+    else a local Ray started for the run with `workers` CPUs); ignored by the local engine. `preload`: modules
+    the local engine's forkserver imports once for all its workers (see engines.local)."""
     if engine == "local":
         import os
 
         from .local import worker_pool
 
         workers = workers or len(os.sched_getaffinity(0))
-        with worker_pool(workers, initializer=initializer, initargs=initargs) as pool:
+        with worker_pool(workers, initializer=initializer, initargs=initargs, preload=preload) as pool:
             pool.capacity = workers
             yield pool
     elif engine == "ray":

@@ -9,20 +9,76 @@ KeyboardInterrupt (a traceback each, mid-import or mid-task) and the pool would 
 inherit, so even their start-up imports are covered); the main process alone sees the interrupt, and on it (or on
 any error) the pool's workers are terminated at once rather than waited for. Whatever they had finished is
 already on disk (every writer stages atomically), so a rerun resumes.
+
+Workers are forked by a forkserver: a clean process (not this one: no threads, no CUDA, no simulator) that
+imports the modules named by `preload` once (ManiSkill with torch costs about 10 s of CPU a process here), so
+each worker starts in a fraction of a second instead of importing them again as a spawned one would; a
+pool, an evaluation or a test started again and again pays the imports once. The server starts with SIGINT
+ignored, so its workers do from their first instruction. Each worker takes the main process's environment
+as it is when its pool starts (as a spawned one would); only modules the server imported read theirs once,
+when it started.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.forkserver
+import os
 import signal
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 
+SIMULATOR = "dpr_data.maniskill.preload"  # ManiSkill's tasks, under the environment runtime.prepare() sets
 
-def _start(initializer: Callable | None, initargs: tuple) -> None:
+_PRELOAD: set[str] = set()
+
+
+def preload(*modules: str) -> None:
+    """Add modules for the forkserver to import once, before it forks any worker (until it has started; a
+    running server keeps what it has and its workers import the rest themselves)."""
+    _PRELOAD.update(modules)
+
+
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT blocked, then ignored, for processes started inside (they inherit the ignored disposition); a
+    Ctrl-C in the meantime stays pending (Linux queues a blocked signal even while it is ignored) and is raised
+    once the handler is back and the signal unblocked. Only the main thread may set handlers: elsewhere a no-op."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def process_context(modules: Iterable[str] = ()) -> multiprocessing.context.BaseContext:
+    """The multiprocessing context every worker of this project starts from (see the module doc): the
+    forkserver, started now if it is not running, having imported `modules` and whatever preload() named."""
+    preload(*modules)
+    multiprocessing.set_forkserver_preload(sorted(_PRELOAD))
+    with _sigint_ignored():
+        multiprocessing.forkserver.ensure_running()
+    return multiprocessing.get_context("forkserver")
+
+
+def adopt_environment(environ: dict[str, str]) -> None:
+    """Make this (forked) worker's environment the main process's, as given: a forkserver's children inherit
+    the server's, fixed when it started."""
+    if environ != os.environ:
+        os.environ.clear()
+        os.environ.update(environ)
+
+
+def _start(initializer: Callable | None, initargs: tuple, environ: dict[str, str]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    adopt_environment(environ)
     if initializer is not None:
         initializer(*initargs)
 
@@ -32,26 +88,17 @@ def _noop() -> None:
 
 
 @contextmanager
-def worker_pool(workers: int, initializer: Callable | None = None, initargs: tuple = ()) -> Iterator[ProcessPoolExecutor]:
-    """A spawn-context ProcessPoolExecutor of `workers` processes (see the module doc)."""
-    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start,
-                               initargs=(initializer, initargs))
-    main = threading.current_thread() is threading.main_thread()  # only the main thread may set handlers
+def worker_pool(workers: int, initializer: Callable | None = None, initargs: tuple = (),
+                preload: Iterable[str] = ()) -> Iterator[ProcessPoolExecutor]:
+    """A ProcessPoolExecutor of `workers` processes forked by the forkserver, `preload` imported there once
+    (see the module doc)."""
+    ctx = process_context(preload)
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_start,
+                               initargs=(initializer, initargs, dict(os.environ)))
     try:
-        if main:
-            # SIGINT blocked first, then ignored: the workers inherit the ignored disposition, and a Ctrl-C during
-            # the launch stays pending (Linux queues a blocked signal even while it is ignored) instead of being
-            # lost, so it is raised here, as KeyboardInterrupt, once the handler is back and the signal unblocked.
-            # (Only one landing between these two calls, microseconds apart, is discarded by setting SIG_IGN.)
-            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-            previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:  # every worker starts now (spawn contexts would start them one by one later)
+        with _sigint_ignored():  # every worker starts now (forkserver contexts would start them one by one later)
             launch = getattr(pool, "_launch_processes", None)
             launch() if launch is not None else pool.submit(_noop)
-        finally:
-            if main:
-                signal.signal(signal.SIGINT, previous)
-                signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
         yield pool
     except BaseException:
         terminate(pool)

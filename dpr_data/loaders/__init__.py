@@ -12,6 +12,9 @@ Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware,
     check_action_size(env, n, where)   a policy's action width against an env's, before any rollout
     ray_dataset(path, split)   a split as a Ray Data dataset, rows decoded by our decoders (the `.[ray]` extra)
     location(path_or_url)   one canonical spelling of a folder or URL (what --resume compares)
+    worker_pool(n, initializer, initargs, preload=(SIMULATOR,))   worker processes forked by a forkserver that
+        imported the simulator once; Ctrl-C ends them quietly. process_context(modules), adopt_environment(env):
+        the same for other process starters (RL env processes)
 """
 
 from ..errors import DprDataError as DataError  # what a bad path or manifest raises, for callers to report
@@ -23,6 +26,8 @@ _WHERE = {
     "OnlineObservations": ".online", "check_action_size": ".online", "check_task": ".online",
     "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardLoader": ".stream",
     "ray_dataset": ".ray_data", "decode_sample": ".ray_data",
+    "worker_pool": "..engines.local", "process_context": "..engines.local", "adopt_environment": "..engines.local",
+    "SIMULATOR": "..engines.local",
     "DemoTrajectories": ".trajectories", "DemoTrajectory": ".trajectories", "demo_trajectories": ".trajectories", "demo_info": ".trajectories",
 }
 

@@ -18,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..engines import UnitLost, engine_session, run_units, task_pool
+from ..engines.local import SIMULATOR
 from ..errors import ConfigError, DprDataError, OutputError
 from ..shards.manifest import Manifest, write_json_atomic, write_manifest
 from ..shards.output_dir import begin_output, commit_output
@@ -173,7 +174,7 @@ def _collect(cfg: CollectDemosConfig) -> Manifest:
     bar.update(min(N, sum(r["success"] for r in done.values())))
     workers = min(cfg.workers, cap)
     with task_pool(cfg.engine, workers, initializer=_init_worker, initargs=(cfg, 1 if workers > 1 else None),
-                   address=cfg.ray_address) as pool:
+                   address=cfg.ray_address, preload=(SIMULATOR,)) as pool:
         todo = [k for k in range(cap) if k not in done] if selected() is None else []
         for k, f in run_units(pool, _attempt, todo, lambda k: (cfg, staging, k), workers):
             try:

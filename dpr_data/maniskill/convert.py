@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..engines import UnitLost, engine_session, run_units, task_pool
+from ..engines.local import SIMULATOR
 from ..errors import OutputError, SourceError
 from ..shards.manifest import Manifest, write_manifest
 from ..shards.output_dir import begin_output, commit_output
@@ -259,7 +260,8 @@ def _convert_units(cfg: ConvertDemosConfig, h5: h5py.File, path: Path, task: str
             _WORKER.pop(key, None)  # the caller's handle: closed by the caller
             _close_worker()
         return
-    with task_pool(cfg.engine, min(cfg.workers, len(todo)), address=cfg.ray_address) as pool:
+    with task_pool(cfg.engine, min(cfg.workers, len(todo)), address=cfg.ray_address,
+                   preload=() if observed else (SIMULATOR,)) as pool:  # replayed: in the simulator
         for ep, f in run_units(pool, _convert_one, todo, lambda ep: (cfg, str(path), task, observed, ep, staging),
                                2 * pool.capacity):
             try:

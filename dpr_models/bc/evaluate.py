@@ -28,8 +28,7 @@ import torch
 from safetensors.torch import load_file
 from tqdm import tqdm
 
-from dpr_data.engines.local import worker_pool
-from dpr_data.loaders import OnlineObservations, check_action_size
+from dpr_data.loaders import SIMULATOR, OnlineObservations, check_action_size, worker_pool
 
 from ..checkpoint import resolve_run_checkpoint
 from ..devices import resolve_device, to_device
@@ -156,9 +155,11 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike,
     else:
         chunks = [seeds[i::opts.workers] for i in range(opts.workers)]
         episodes, videos = [], {}
-        # spawn (ManiSkill/SAPIEN and torch threads do not survive fork); a Ctrl-C ends the workers quietly
+        # forked by a clean forkserver (ManiSkill/SAPIEN and torch threads do not survive a fork of this
+        # process), the simulator and this module imported there once; a Ctrl-C ends the workers quietly
         with worker_pool(opts.workers, initializer=_init_worker,
-                         initargs=(str(checkpoint), str(demos), depth, opts.max_episode_steps)) as pool:
+                         initargs=(str(checkpoint), str(demos), depth, opts.max_episode_steps),
+                         preload=(SIMULATOR, __name__)) as pool:
             futures = [pool.submit(_worker_run, c, [s for s in c if s in record]) for c in chunks if c]
             for f in futures:
                 eps, vids = f.result()

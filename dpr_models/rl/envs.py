@@ -40,15 +40,21 @@ def state_obs(env) -> np.ndarray:
 
 
 class _CpuFactory:
-    """Picklable env constructor for the worker processes (one torch thread each: one process per core)."""
+    """Picklable env constructor for the worker processes (one torch thread each: one process per core), run
+    in the main process's environment of the moment the envs start."""
 
     def __init__(self, task: str, control_mode: str, max_episode_steps: int, robot: str | None):
         self.args = (task, control_mode, max_episode_steps, robot)
+        self.environ = dict(os.environ)
 
     def __call__(self):
-        torch.set_num_threads(1)
+        import multiprocessing
+
         from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
+        if multiprocessing.parent_process() is not None:  # gymnasium also builds one in the main process, for
+            loaders.adopt_environment(self.environ)       # its spaces: that one leaves the process as it was
+            torch.set_num_threads(1)
         return CPUGymWrapper(make_state_env(*self.args))
 
 
@@ -63,7 +69,8 @@ class Step:
 
 
 class CpuEnvs:
-    """`n` processes of one physx_cpu env each (spawned, so SAPIEN and torch start clean)."""
+    """`n` processes of one physx_cpu env each, forked by the project's forkserver (loaders.process_context:
+    SAPIEN and torch start clean, the simulator imported there once)."""
 
     def __init__(self, task: str, control_mode: str, max_episode_steps: int, n: int, device: torch.device,
                  robot: str | None = ROBOT):
@@ -72,8 +79,9 @@ class CpuEnvs:
         loaders.check_task(task)  # one line for an unknown task or missing assets, before any process starts
         self.device, self.num_envs = device, n
         try:
+            loaders.process_context((loaders.SIMULATOR, __name__))
             self.env = AsyncVectorEnv([_CpuFactory(task, control_mode, max_episode_steps, robot)] * n,
-                                      context="spawn", autoreset_mode=AutoresetMode.SAME_STEP)
+                                      context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP)
         except Exception as e:  # noqa: BLE001 - a worker that cannot build its env: its message, in one line
             raise DataError(f"{task}: an env process could not start ({type(e).__name__}: {e})".splitlines()[0]) from None
         self.obs_dim = int(self.env.single_observation_space.shape[0])

@@ -205,9 +205,13 @@ def train(cfg: RLConfig) -> dict:
     else:
         demos = replay_demos(Path(cfg.demos), cfg.task, control_mode, cfg.progress)
         demos.save(demo_file)
-    envs = make_envs(cfg.task, control_mode, cfg.max_episode_steps, cfg.envs, cfg.sim_backend, device)
+    threads = torch.get_num_threads()
+    if cfg.sim_backend == "physx_cpu":  # the learner takes one core, the env processes the others (and a
+        torch.set_num_threads(1)        # caller in the same process gets its thread count back at the end)
+    envs = None
     eval_envs = None
     try:
+        envs = make_envs(cfg.task, control_mode, cfg.max_episode_steps, cfg.envs, cfg.sim_backend, device)
         if envs.obs_dim != demos.obs.shape[1] or envs.act_dim != demos.actions.shape[1]:
             raise ValueError(f"{cfg.demos}: demo states/actions are {demos.obs.shape[1]}/{demos.actions.shape[1]}-D, the "
                              f"env's {envs.obs_dim}/{envs.act_dim}-D")
@@ -400,6 +404,8 @@ def train(cfg: RLConfig) -> dict:
         tb.close()
         return {**row, "best": state["best"], "iteration": state["iteration"], "env_steps": state["env_steps"]}
     finally:
-        envs.close()
+        torch.set_num_threads(threads)
+        if envs is not None:
+            envs.close()
         if eval_envs is not None:
             eval_envs.close()

@@ -10,14 +10,17 @@ import pytest
 from dpr_data.cards.card import write_card
 from dpr_data.scannet.build import build_scannet
 from dpr_data.scannet.config import BuildScanNetConfig
+from tests.conftest import built_once
 
 
 @pytest.fixture(scope="session")
 def scannet_build(sample_source, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("card-scannet") / "scannet"
-    report = build_scannet(BuildScanNetConfig(source=sample_source, out=out, frame_skip=5, workers=1, progress=False))
-    assert report.ok
-    return out
+    def build(d: Path) -> None:
+        report = build_scannet(BuildScanNetConfig(source=sample_source, out=d / "scannet", frame_skip=5, workers=1,
+                                                  progress=False))
+        assert report.ok
+
+    return built_once(tmp_path_factory, "card-scannet", build) / "scannet"
 
 
 @pytest.fixture(scope="session")

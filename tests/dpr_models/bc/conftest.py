@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from dpr_models.cli import main
+from tests.conftest import built_once
 
 FAST = ["--epochs", "2", "--batch-size", "32", "--num-workers", "0", "--no-progress", "--device", "cpu"]
 
@@ -18,7 +19,8 @@ def demos(ms3_demos) -> Path:
 
 @pytest.fixture(scope="session")
 def run(demos, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("bc") / "run"
-    assert main(["bc", "--demos", str(demos), "--out", str(out), *FAST, "--eval-every", "2", "--episodes", "2",
-                 "--max-episode-steps", "4"]) == 0
-    return out
+    def build(d: Path) -> None:
+        assert main(["bc", "--demos", str(demos), "--out", str(d / "run"), *FAST, "--eval-every", "2", "--episodes",
+                     "2", "--max-episode-steps", "4"]) == 0
+
+    return built_once(tmp_path_factory, "bc", build) / "run"

@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from dpr_models.cli import main
+from tests.conftest import built_once
 
 TINY = ["--steps-per-iteration", "100", "--bc-epochs", "3", "--eval-episodes", "2", "--eval-every", "1",
         "--minibatch-size", "50", "--update-epochs", "2", "--max-episode-steps", "20", "--no-progress"]
@@ -19,9 +20,10 @@ def rows(run: Path) -> list[dict]:
 
 @pytest.fixture(scope="session")
 def dapg_run(ms3_demos, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("dapg") / "run"
-    assert main(["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out), "--workers", "2",
-                 "--total-env-steps", "200", "--keep-checkpoints", "5", *TINY]) == 0
-    return out
+    def build(d: Path) -> None:
+        assert main(["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(d / "run"), "--workers",
+                     "2", "--total-env-steps", "200", "--keep-checkpoints", "5", *TINY]) == 0
+
+    return built_once(tmp_path_factory, "dapg", build) / "run"
 
 

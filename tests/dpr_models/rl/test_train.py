@@ -94,7 +94,13 @@ def test_kill_mid_run_then_resume_matches_an_uninterrupted_run(ms3_demos, tmp_pa
     shutil.copytree(ms3_demos, demos)
     common = ["--task", "PickCube-v1", "--demos", str(demos), "--workers", "2", "--total-env-steps", "400", *TINY]
     full = tmp_path / "full"
-    assert main(["dapg", "--out", str(full), *common]) == 0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:  # the trainer's learner runs on one thread; the caller gets its own count back
+        assert main(["dapg", "--out", str(full), *common]) == 0
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
     killed = tmp_path / "killed"
     cmd = [sys.executable, "-m", "dpr_models.cli", "dapg", "--out", str(killed), *common]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
