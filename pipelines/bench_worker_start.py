@@ -1,6 +1,6 @@
 """Worker start-up: the project's forkserver (dpr_data.engines.local.worker_pool) against spawned workers.
 
-    python pipelines/bench_worker_start.py [--workers 2] [--repeats 3] [--task PickCube-v1]
+    python pipelines/bench_worker_start.py [--workers 2] [--repeats 3] [--task PickCube-v1] [--markdown]
 
 Each pool of `--workers` processes builds one ManiSkill state env per worker and resets it (what collect-demos,
 convert-demos' replays, BC evaluation and the RL env processes do first), and the time until every worker is
@@ -15,8 +15,13 @@ import argparse
 import multiprocessing
 import os
 import statistics
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tables import print_table  # noqa: E402
 
 HOLD_S = 0.5  # each worker holds its task this long, so every worker takes one
 
@@ -48,6 +53,7 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--task", default="PickCube-v1")
+    ap.add_argument("--markdown", action="store_true", help="the table as Markdown (for the README)")
     a = ap.parse_args()
     from dpr_data.engines.local import SIMULATOR, worker_pool
 
@@ -57,10 +63,11 @@ def main() -> int:
     fork = [_time_pool(lambda: worker_pool(a.workers, initializer=_build, initargs=(a.task,), preload=(SIMULATOR,)),
                        a.workers) for _ in range(a.repeats)]
     base = statistics.median(spawn)
-    print("| start method | pool 1 (s) | later pools, median (s) | later pools vs spawn |\n| --- | ---: | ---: | ---: |")
+    rows = []
     for name, ts in (("spawn", spawn), ("forkserver (worker_pool)", fork)):
         later = statistics.median(ts[1:]) if len(ts) > 1 else ts[0]
-        print(f"| {name} | {ts[0]:.1f} | {later:.1f} | {base / later:.2f}x |")
+        rows.append([name, f"{ts[0]:.1f}", f"{later:.1f}", f"{base / later:.2f}x"])
+    print_table(["start method", "pool 1 (s)", "later pools, median (s)", "later pools vs spawn"], rows, a.markdown)
     print(f"({a.workers} workers, {a.task}, {a.repeats} pools each, {os.cpu_count()} cores)")
     return 0
 
