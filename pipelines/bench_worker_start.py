@@ -62,7 +62,7 @@ def main() -> int:
              for _ in range(a.repeats)]
     fork = [_time_pool(lambda: worker_pool(a.workers, initializer=_build, initargs=(a.task,), preload=(SIMULATOR,)),
                        a.workers) for _ in range(a.repeats)]
-    base = statistics.median(spawn)
+    base = statistics.median(spawn[1:]) if len(spawn) > 1 else spawn[0]  # later pools against later pools
     rows = []
     for name, ts in (("spawn", spawn), ("forkserver (worker_pool)", fork)):
         later = statistics.median(ts[1:]) if len(ts) > 1 else ts[0]

@@ -30,10 +30,13 @@ SAMPLE_SCENES = {"scene0000_00": "train", "scene0011_00": "val"}
 SAMPLE_FRAMES = 22  # frame 20 has lost tracking (see dpr_data/scannet/sample.py)
 
 
-def pytest_collection_modifyitems(items):
+@pytest.hookimpl(tryfirst=True)  # before xdist's own hook reads the groups (xdist < 3.9 reads them there)
+def pytest_collection_modifyitems(config, items):
     """Under pytest-xdist (`make test`: --dist loadgroup) each file's tests run on one worker, as --dist loadfile
     would place them, so its module fixtures are built once; the files that use the session's local Ray share one
     worker, so no two Rays start at once on the machine."""
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
     for item in items:
         group = "ray" if "ray_local" in item.fixturenames else item.nodeid.split("::")[0]
         item.add_marker(pytest.mark.xdist_group(group))
@@ -105,34 +108,36 @@ def source_copy(sample_source, tmp_path) -> Path:
     return dst
 
 
-def _converted(file: Path, tmp_path_factory, name: str, **kw) -> Path:
-    """The task folder of `file` converted (a manifest.json beside its splits)."""
+def _converted(file: Path, tmp_path_factory, name: str, task: str, **kw) -> Path:
+    """The task folder of `file` converted."""
     from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
 
     if not file.exists():
         pytest.skip(f"fixture missing: {file}")
-    out = built_once(tmp_path_factory, name, lambda d: convert_demos(ConvertDemosConfig(file=file, out=d,
-                     progress=False, **kw)))
-    return next(p for p in sorted(out.iterdir()) if (p / "manifest.json").is_file())
+
+    def build(d: Path) -> None:
+        assert convert_demos(ConvertDemosConfig(file=file, out=d, progress=False, **kw)).task == task
+
+    return built_once(tmp_path_factory, name, build) / task
 
 
 @pytest.fixture(scope="session")
 def ms2_demos(tmp_path_factory) -> Path:
     """ManiSkill 2's PickCube-v0 file converted (read-only: copy it to damage it)."""
-    return _converted(MS2_FILE, tmp_path_factory, "ms2-demos")
+    return _converted(MS2_FILE, tmp_path_factory, "ms2-demos", "PickCube-v0")
 
 
 @pytest.fixture(scope="session")
 def ms3_plan_demos(tmp_path_factory) -> Path:
     """ManiSkill 3's PickCube-v1 motion-planning file (no observations), its first trajectory replayed, rendered
     and converted by one local process (read-only)."""
-    return _converted(MS3_PLAN, tmp_path_factory, "ms3-plan-demos", count=1)
+    return _converted(MS3_PLAN, tmp_path_factory, "ms3-plan-demos", "PickCube-v1", count=1)
 
 
 @pytest.fixture(scope="session")
 def ms3_demos(tmp_path_factory) -> Path:
     """ManiSkill 3's PickCube-v1 replay file converted (read-only: copy it to damage it)."""
-    return _converted(MS3_FILE, tmp_path_factory, "ms3-demos")
+    return _converted(MS3_FILE, tmp_path_factory, "ms3-demos", "PickCube-v1")
 
 
 @pytest.fixture(scope="session")
@@ -206,7 +211,7 @@ def ctrl_c(proc, deadline_s: float = 60) -> tuple[int, list[str], list[int]]:
 
 @pytest.fixture(scope="session")
 def s3_server():
-    """A local S3 (moto's server, the real protocol over HTTP) that s3fs, botocore and spawned worker processes
+    """A local S3 (moto's server, the real protocol over HTTP) that s3fs, botocore and worker processes
     reach through AWS_ENDPOINT_URL; test credentials in the environment. Yields the endpoint URL."""
     import logging
 

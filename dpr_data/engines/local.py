@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import multiprocessing
 import multiprocessing.forkserver
+import multiprocessing.resource_tracker
 import os
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -43,27 +45,46 @@ def preload(*modules: str) -> None:
 
 @contextmanager
 def _sigint_ignored() -> Iterator[None]:
-    """SIGINT blocked, then ignored, for processes started inside (they inherit the ignored disposition); a
-    Ctrl-C in the meantime stays pending (Linux queues a blocked signal even while it is ignored) and is raised
-    once the handler is back and the signal unblocked. Only the main thread may set handlers: elsewhere a no-op."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+    """SIGINT blocked, then ignored, for processes started inside (they inherit the ignored disposition and the
+    blocked mask); a Ctrl-C in the meantime stays pending (Linux queues a blocked signal even while it is
+    ignored) and is raised once the handler is back and the signal unblocked. Only the main thread may set
+    handlers: elsewhere SIGINT is only blocked (in this thread, and so in what it starts)."""
+    main = threading.current_thread() is threading.main_thread()
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        if main:
+            signal.signal(signal.SIGINT, previous)
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+@contextmanager
+def _environment(**values: str | None) -> Iterator[None]:
+    saved = {k: os.environ.get(k) for k in values}
+    try:
+        for k, v in values.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
+        yield
+    finally:
+        for k, v in saved.items():
+            os.environ.pop(k, None) if v is None else os.environ.__setitem__(k, v)
 
 
 def process_context(modules: Iterable[str] = ()) -> multiprocessing.context.BaseContext:
     """The multiprocessing context every worker of this project starts from (see the module doc): the
-    forkserver, started now if it is not running, having imported `modules` and whatever preload() named."""
+    forkserver, started now if it is not running, having imported `modules` and whatever preload() named.
+
+    The server is a `python -c` process: it would find modules first in its working directory and ignore this
+    process's sys.path, so it starts with this sys.path (PYTHONPATH, PYTHONSAFEPATH: no working directory), and
+    it imports the modules through _forkserver_preload, best effort: a module that fails to import there is
+    imported (and its error reported) by the worker that needs it, rather than ending the server."""
     preload(*modules)
-    multiprocessing.set_forkserver_preload(sorted(_PRELOAD))
-    with _sigint_ignored():
+    multiprocessing.set_forkserver_preload([f"{__package__}._forkserver_preload"])
+    multiprocessing.resource_tracker.ensure_running()  # first: its own start unblocks SIGINT when done
+    with _sigint_ignored(), _environment(PYTHONPATH=os.pathsep.join(p for p in sys.path if p), PYTHONSAFEPATH="1",
+                                         DPR_FORKSERVER_PRELOAD=",".join(sorted(_PRELOAD))):
         multiprocessing.forkserver.ensure_running()
     return multiprocessing.get_context("forkserver")
 

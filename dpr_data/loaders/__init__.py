@@ -12,8 +12,8 @@ Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware,
     check_action_size(env, n, where)   a policy's action width against an env's, before any rollout
     ray_dataset(path, split)   a split as a Ray Data dataset, rows decoded by our decoders (the `.[ray]` extra)
     location(path_or_url)   one canonical spelling of a folder or URL (what --resume compares)
-    worker_pool(n, initializer, initargs, preload=(SIMULATOR,))   worker processes forked by a forkserver that
-        imported the simulator once; Ctrl-C ends them quietly. process_context(modules), adopt_environment(env):
+    worker_pool(n, initializer, initargs, preload=())   worker processes forked by a forkserver that imported
+        `preload` once (SIMULATOR: ManiSkill); Ctrl-C ends them quietly. process_context(modules), adopt_environment(env):
         the same for other process starters (RL env processes)
 """
 

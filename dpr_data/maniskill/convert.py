@@ -12,6 +12,7 @@ Every trajectory of the file is kept (its success is recorded); trajectory ids a
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -219,6 +220,8 @@ def _convert_one(cfg: ConvertDemosConfig, path: str, task: str, observed: bool, 
         if envs is None:
             from .rollout import RenderEnvs
 
+            if cfg.workers > 1:  # one process per core, as collect-demos' workers: lavapipe must not oversubscribe
+                os.environ["LP_NUM_THREADS"] = "1"
             _close_envs()
             envs = _WORKER["envs"] = RenderEnvs.create(task, cfg.control_mode, cfg.image_size, cfg.depth,
                                                        cfg.max_episode_steps)

@@ -206,7 +206,8 @@ def _run_tasks(tasks: list[ChunkTask], workers: int, engine: str = "local",
     if engine == "local" and (workers <= 1 or len(tasks) <= 1):
         yield from map(process_chunk, tasks)
         return
-    # spawn: no fork of a process that has threads (tqdm, OpenCV); a Ctrl-C ends the workers quietly (engines/local.py)
+    # forked by the forkserver, not from this process (it has threads: tqdm, OpenCV); a Ctrl-C ends the workers
+    # quietly (engines/local.py)
     # an interrupt or error ends the workers at once (task_pool), dropping what is queued
     with task_pool(engine, min(workers, len(tasks)), address=address) as pool:
         for t, f in run_units(pool, process_chunk, tasks, lambda t: (t,), 4 * pool.capacity):

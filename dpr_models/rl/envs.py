@@ -45,15 +45,13 @@ class _CpuFactory:
 
     def __init__(self, task: str, control_mode: str, max_episode_steps: int, robot: str | None):
         self.args = (task, control_mode, max_episode_steps, robot)
-        self.environ = dict(os.environ)
+        self.environ, self.creator = dict(os.environ), os.getpid()
 
     def __call__(self):
-        import multiprocessing
-
         from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
-        if multiprocessing.parent_process() is not None:  # gymnasium also builds one in the main process, for
-            loaders.adopt_environment(self.environ)       # its spaces: that one leaves the process as it was
+        if os.getpid() != self.creator:  # gymnasium also builds one in the creating process, for its spaces:
+            loaders.adopt_environment(self.environ)  # that one leaves the process as it was
             torch.set_num_threads(1)
         return CPUGymWrapper(make_state_env(*self.args))
 

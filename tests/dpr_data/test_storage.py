@@ -130,7 +130,7 @@ def test_a_sens_on_s3_is_read_by_ranges(sample_source, s3_bucket):
 def test_build_from_and_to_s3_with_worker_processes(sample_source, shards_skip2, s3_bucket):
     src, out = f"s3://{s3_bucket}/scannet", f"s3://{s3_bucket}/shards"
     upload(sample_source, src)
-    build(src, out, workers=2)  # each spawned worker reads its chunks from the store itself
+    build(src, out, workers=2)  # each worker process reads its chunks from the store itself
     tree = remote_tree(out)
     assert shards_and_index(tree) == shards_and_index(tree_bytes(shards_skip2))
     r = _cli("verify", out)  # dpr-data verify of the URL, in a fresh process

@@ -33,34 +33,50 @@ def test_a_ctrl_c_while_workers_start_is_raised_once_they_have_started_and_they_
 
 
 FORKSERVER = textwrap.dedent("""
-    import multiprocessing.forkserver, os, sys
-    from dpr_data.engines.local import preload, worker_pool
+    import multiprocessing.forkserver, os, signal, sys
+    import dpr_data
+    from dpr_data.engines.local import preload, process_context, worker_pool
 
     def report(_):
         return ("colorsys" in sys.modules, os.getppid(), os.environ.get("DPR_TEST_LATE"),
-                "DPR_TEST_GONE" in os.environ)
+                "DPR_TEST_GONE" in os.environ, dpr_data.__file__)
 
-    if __name__ == "__main__":
+    def sigint(q):  # a bare process of the context: no pool initializer between the fork and this
+        q.put(signal.getsignal(signal.SIGINT) is signal.SIG_IGN)
+
+    if __name__ == "__main__":  # (a worker imports this file too, as __mp_main__)
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal, whatever ran this test
         os.environ["DPR_TEST_GONE"] = "1"
-        preload("colorsys")  # imported by nothing else
+        preload("colorsys", "no_such_module_here", "broken_on_import")  # the last raises RuntimeError
         with worker_pool(1) as pool:
             first = pool.submit(report, 0).result()
         server = multiprocessing.forkserver._forkserver._forkserver_pid
-        ignored = int(next(ln for ln in open(f"/proc/{server}/status") if ln.startswith("SigIgn:")).split()[1], 16)
         os.environ["DPR_TEST_LATE"] = "yes"  # changed after the server started: the next pool's workers see it
         del os.environ["DPR_TEST_GONE"]
         with worker_pool(2) as pool:
             later = list(pool.map(report, range(2)))
-        print(first[0], first[1] == server, first[1] != os.getpid(), bool(ignored >> 1 & 1), later[0][2:], later[1][2:],
-              multiprocessing.forkserver._forkserver._forkserver_pid == server)
+        ctx = process_context()
+        q = ctx.Queue()
+        p = ctx.Process(target=sigint, args=(q,))
+        p.start()
+        ignored = q.get(timeout=60)
+        p.join()
+        print(first[0], first[1] == server, first[1] != os.getpid(), ignored, later[0][2:4], later[1][2:4],
+              multiprocessing.forkserver._forkserver._forkserver_pid == server, first[4] == dpr_data.__file__)
 """)
 
 
 def test_workers_fork_from_one_forkserver_with_the_preload_and_take_the_current_environment(tmp_path):
-    script = tmp_path / "fs.py"
+    script = tmp_path / "script" / "fs.py"
+    script.parent.mkdir()
     script.write_text(FORKSERVER)
-    out = subprocess.run([sys.executable, script], capture_output=True, text=True, timeout=120)
-    # preloaded, forked by the server (not this process), the server ignores SIGINT (bit 2 of SigIgn), the later
-    # pool's workers see the environment as it is now, and the same server forked both pools
-    assert out.stdout.split() == ["True", "True", "True", "True", "('yes',", "False)", "('yes',", "False)", "True"], \
-        (out.stdout, out.stderr)
+    (tmp_path / "script" / "broken_on_import.py").write_text("raise RuntimeError('broken')\n")
+    # a decoy package in the working directory: the server must import the caller's, by the caller's sys.path
+    (tmp_path / "cwd" / "dpr_data").mkdir(parents=True)
+    (tmp_path / "cwd" / "dpr_data" / "__init__.py").write_text("raise SystemExit('the decoy was imported')\n")
+    out = subprocess.run([sys.executable, script], capture_output=True, text=True, timeout=180, cwd=tmp_path / "cwd")
+    # preloaded (a module that cannot be imported, however it fails, does not end the server), forked by the
+    # server (not this process), SIGINT ignored from a worker's first instruction, the later pool's workers see
+    # the environment as it is now, the same server forked every pool, and it imported the caller's dpr_data
+    assert out.stdout.split() == ["True", "True", "True", "True", "('yes',", "False)", "('yes',", "False)", "True",
+                                  "True"], (out.stdout, out.stderr)

@@ -58,10 +58,11 @@ def test_warm_start_then_iterations_with_a_decaying_demo_term(dapg_run):
     assert sorted(p.name for p in (dapg_run / "evals").iterdir()) == [f"iter-{k:06d}.json" for k in range(3)]
 
 
-def test_eval_command_on_a_dapg_run_uses_held_out_seeds(dapg_run, ms3_demos):
-    assert main(["eval", "--policy", str(dapg_run), "--episodes", "3", "--max-episode-steps", "5", "--no-progress"]) == 0
-    res = json.loads((dapg_run / "eval-000000.json").read_text()) if (dapg_run / "eval-000000.json").exists() else \
-        json.loads(next(dapg_run.glob("eval-0*.json")).read_text())
+def test_eval_command_on_a_dapg_run_uses_held_out_seeds(dapg_run, ms3_demos, tmp_path):
+    # --out: the shared run folder stays read-only (another worker may be copying it)
+    assert main(["eval", "--policy", str(dapg_run), "--episodes", "3", "--max-episode-steps", "5", "--no-progress",
+                 "--out", str(tmp_path / "eval.json")]) == 0
+    res = json.loads((tmp_path / "eval.json").read_text())
     assert res["episodes"] == 3 and res["task"] == "PickCube-v1" and res["algo"] == "dapg"
     import pyarrow.parquet as pq
 
