@@ -76,7 +76,7 @@ def make_env(task: str, **kwargs):
     logger.setLevel(logging.ERROR)
     kwargs.setdefault("sim_backend", "physx_cpu")
     try:
-        return gym.make(task, **kwargs)
+        env = gym.make(task, **kwargs)
     except RuntimeError as e:
         if "physical device" in str(e) or "Vulkan" in str(e):
             raise SimulatorError(f"{task}: no usable Vulkan device ({e}); `make setup` installs Mesa 25 lavapipe") from None
@@ -85,3 +85,26 @@ def make_env(task: str, **kwargs):
         opts = {k: kwargs[k] for k in ("control_mode", "robot_uids", "sensor_configs") if k in kwargs}
         raise ConfigError(f"{task}: ManiSkill refused {opts}: {e or type(e).__name__} "
                           f"(check --control-mode and --shader)") from None
+    keep_renderer(env)
+    return env
+
+
+_RENDERERS: dict[str, object] = {}  # render device -> an empty render system, kept for the process's life
+
+
+def keep_renderer(env) -> None:
+    """Keep SAPIEN's renderer for the life of the process. SAPIEN frees it, and with it the BRDF lookup table it
+    computes for the first picture (10-20 s of lavapipe on a CPU), when a process's last env goes, so the next env
+    computes it again: an evaluation every N epochs, or a test after a test. One empty render system per render
+    device holds it (`pipelines/bench_env_rebuild.py`); best effort: a device that cannot render is left alone."""
+    device = getattr(env.unwrapped, "_render_device", None)
+    if device is None or str(device) in _RENDERERS:
+        return
+    try:
+        import sapien
+        from mani_skill.render.utils import can_render
+
+        if can_render(device):
+            _RENDERERS[str(device)] = sapien.render.RenderSystem(device)
+    except Exception:  # noqa: BLE001 - only an optimisation: the env itself is built and works
+        pass
