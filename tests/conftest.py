@@ -16,6 +16,13 @@ FIXTURES = SHARED / "fixtures"
 SCANNET_FIXTURE = FIXTURES / "scannet" / "scans" / "scene0707_00"
 sys.path.insert(0, str(REPO / "pipelines"))  # the reference port of ScanNet's reader
 
+if os.environ.get("PYTEST_XDIST_WORKER") is not None:
+    # `make test` runs one pytest worker per core, and many tests start processes of their own: one OpenMP
+    # thread each (torch's intra-op pool, inherited by the processes they start) rather than one per core, whose
+    # threads then spin and wait for cores the other workers hold (the policy and pretraining tests ran 3-4x
+    # slower so; the suite went from 26 to 18 minutes with this and the kept renderer of make_env)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 # One forkserver forks every worker process of the session (dpr_data.engines.local): the simulator and the
 # modules its workers run imported there once, whichever test starts it first
 from dpr_data.engines.local import SIMULATOR, preload  # noqa: E402
