@@ -66,7 +66,7 @@ def main() -> int:
         r = subprocess.run([sys.executable, __file__, "--child", approach, "--task", a.task, "--rebuilds",
                             str(a.rebuilds), "--image-size", str(a.image_size)], capture_output=True, text=True)
         if r.returncode:
-            raise SystemExit(f"bench_env_rebuild: the {approach} run failed: {r.stderr.strip().splitlines()[-1:]}")
+            raise SystemExit(f"bench_env_rebuild: the {approach} run failed: {(r.stderr.strip().splitlines() or [''])[-1]}")
         runs[approach] = json.loads(r.stdout.strip().splitlines()[-1])
     base = statistics.median(runs["gym.make"][1:])
     rows = [[name if name == "gym.make" else "make_env (renderer kept)", f"{ts[0]:.1f}",

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
-import pyarrow.parquet as pq
 import pytest
 
 from tests.conftest import REPO
@@ -15,26 +15,37 @@ SCRIPT = REPO / "pipelines" / "expert_stages.py"
 EXPERT = REPO / "experts" / "PickCube-v1"
 
 
-def test_stage_flags_of_the_shipped_expert_on_held_out_seeds(tmp_path):
-    if not (EXPERT / "config.json").is_file():
+def stages(*args):
+    return subprocess.run([sys.executable, SCRIPT, *map(str, args)], capture_output=True, text=True)
+
+
+def test_stage_flags_of_the_shipped_expert_on_the_episodes_of_its_evaluation(tmp_path):
+    if not (EXPERT / "eval.json").is_file():
         pytest.skip(f"no shipped expert at {EXPERT}")
     out = tmp_path / "stages.json"
-    r = subprocess.run([sys.executable, SCRIPT, EXPERT, "--episodes", "2", "--out", out], capture_output=True,
-                       text=True)
+    r = stages(EXPERT, "--episodes", "3", "--out", out)
     assert r.returncode == 0, r.stderr
-    res = json.loads(out.read_text())
+    res, ev = json.loads(out.read_text()), json.loads((EXPERT / "eval.json").read_text())
     ever = res["ever_true"]
-    assert res["task"] == "PickCube-v1" and res["episodes"] == 2 and len(set(res["seeds"])) == 2
-    assert {"success", "is_grasped", "is_obj_placed", "is_robot_static"} <= set(ever)
-    assert all(v in (0.0, 0.5, 1.0) for v in ever.values())
+    # the held-out seeds `dpr-train eval` played (eval.json), the same episodes: its success rate on them
+    assert res["task"] == "PickCube-v1" and res["seeds"] == ev["seeds"][:3]
+    assert ever["success"] == pytest.approx(sum(e["success_once"] for e in ev["per_episode"][:3]) / 3)
+    assert ever["success"] > 0 and {"is_grasped", "is_obj_placed", "is_robot_static"} <= set(ever)
     # PickCube's success is the cube placed at the goal with the robot static: never without them
-    assert ever["success"] <= min(ever["is_obj_placed"], ever["is_robot_static"])
-    dataset_seeds = {r["seed"] for r in pq.read_table(EXPERT / "dataset" / "index.parquet").to_pylist()}
-    assert not set(res["seeds"]) & dataset_seeds  # held out: no demo's seed
-    assert "is_grasped" in r.stdout and "held-out episodes" in r.stdout
+    assert ever["success"] <= min(ever["is_obj_placed"], ever["is_robot_static"], ever["is_grasped"] + 1e-9)
+    assert "is_grasped" in r.stdout and "3 held-out episodes" in r.stdout
 
 
-def test_a_folder_that_is_not_a_run_is_one_line(tmp_path):
-    r = subprocess.run([sys.executable, SCRIPT, tmp_path], capture_output=True, text=True)
-    err = r.stderr.strip().splitlines()
-    assert r.returncode == 1 and len(err) == 1 and str(tmp_path) in err[0] and "Traceback" not in r.stderr
+def test_bad_runs_are_one_line(tmp_path):
+    if not (EXPERT / "config.json").is_file():
+        pytest.skip(f"no shipped expert at {EXPERT}")
+    copy = tmp_path / "expert"
+    shutil.copytree(EXPERT, copy)
+    shutil.rmtree(copy / "dataset")  # no held-out seeds beside it, and its config's --demos is another machine's
+    ckpt_cfg = copy / "checkpoints" / "best" / "config.json"  # the config the policy is loaded with
+    ckpt_cfg.write_text(json.dumps({**json.loads(ckpt_cfg.read_text()), "demos": str(tmp_path / "gone")}))
+    for run in (tmp_path / "nothing", copy):
+        r = stages(run)
+        err = r.stderr.strip().splitlines()
+        assert r.returncode == 1 and len(err) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "gone" in err[0]
