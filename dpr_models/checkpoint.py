@@ -51,6 +51,12 @@ def load_optimizer_tensors(opt: torch.optim.Optimizer, tensors: dict[str, torch.
         opt.state[p][name] = v.float().cpu() if name == "step" else v.to(p.device)
 
 
+def run_folder(checkpoint: Path) -> Path:
+    """The run (or shipped expert) folder a resolved checkpoint belongs to: RUN for RUN/checkpoints/<name>, else the
+    checkpoint folder itself."""
+    return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint
+
+
 def resolve_run_checkpoint(path: Path, which: str, weights: str, kind: str) -> Path:
     """A checkpoint folder (holding `weights`), or RUN/checkpoints/<which> (best falls back to last); ValueError
     naming what was expected otherwise."""

@@ -67,9 +67,10 @@ def run(cmd) -> int:
     if isinstance(cmd, EvalConfig):
         from .bc.evaluate import evaluate_checkpoint, resolve_checkpoint
         from .bc.expert import dataset_of
+        from .checkpoint import run_folder
 
         ckpt = resolve_checkpoint(Path(cmd.policy), cmd.checkpoint)
-        run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt
+        run_dir = run_folder(ckpt)
         demos = cmd.demos or dataset_of(ckpt, json.loads((ckpt / "config.json").read_text()))
         out = cmd.out or run_dir / f"eval-{ckpt.name}.json"  # RUN/eval.json stays the training's best
         res = evaluate_checkpoint(ckpt, demos, cmd.evaluation, cmd.device,

@@ -4,8 +4,8 @@ the process's life) against plain `gym.make`.
     python pipelines/bench_env_rebuild.py [--rebuilds 3] [--task PickCube-v1] [--image-size 128] [--markdown]
 
 Each approach runs in a fresh process: it builds a camera env (`obs_mode="rgb"`, the recording env's kind), takes
-its first observation, closes and frees it, `--rebuilds` times in a row, as BC's online evaluation every N epochs,
-`dpr-train eval` after training, or one test after another do. SAPIEN frees its renderer with a process's last env
+its first observation, closes and frees it, `--rebuilds` times in a row, as BC training's in-process evaluation
+every N epochs, several evaluations in one notebook, or one test after another do. SAPIEN frees its renderer with a process's last env
 and computes its BRDF lookup table again for the next env's first picture (on lavapipe, seconds of CPU); the
 kept renderer pays that once. Prints seconds for the first build and the median of the later ones, and the
 ratio of the later ones against gym.make's, measured in the same run.

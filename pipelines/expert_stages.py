@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -38,20 +39,22 @@ def stages(run: Path, which: str, episodes: int, eval_seed: int, demos: Path | N
     import torch
 
     from dpr_data.loaders import check_action_size
+    from dpr_models.checkpoint import run_folder
     from dpr_models.rl.envs import make_state_env
     from dpr_models.rl.evaluate import eval_seeds
     from dpr_models.rl.expert import load_state_policy, resolve
 
     ckpt = resolve(run, which)
     policy, cfg = load_state_policy(ckpt)
-    run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt
+    run_dir = run_folder(ckpt)
     dataset = demos or (run_dir / "dataset" if (run_dir / "dataset").is_dir() else Path(cfg.get("demos", run_dir)))
     seeds = eval_seeds(dataset, episodes, eval_seed)
     horizon = int(cfg["max_episode_steps"])
     env = make_state_env(cfg["task"], cfg["control_mode"], horizon, cfg.get("robot"))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as the trainer's evaluations
-    ever: dict[str, int] = {}
+    names: set[str] = set()  # the env's flags, true or not
+    counts: Counter[str] = Counter()  # episodes in which each was ever true
     try:
         check_action_size(env, int(cfg["act_dim"]), str(ckpt))
         for seed in seeds:
@@ -64,20 +67,17 @@ def stages(run: Path, which: str, episodes: int, eval_seed: int, demos: Path | N
                     a = policy.act(torch.as_tensor(obs).float().reshape(1, -1)).numpy()[0]
                 obs, _, term, trunc, info = env.step(a)
                 flags = {k: _flag(v) for k, v in info.items()}
+                names |= {k for k, v in flags.items() if v is not None}
                 seen |= {k for k, v in flags.items() if v}
-                for k, v in flags.items():  # flags never seen true still get a row
-                    if v is not None:
-                        ever.setdefault(k, 0)
                 if bool(torch.as_tensor(term).any() or torch.as_tensor(trunc).any()):
                     break
-            for k in seen:
-                ever[k] = ever.get(k, 0) + 1
+            counts.update(seen)
     finally:
         torch.set_num_threads(threads)
         env.close()
     return {"task": cfg["task"], "checkpoint": str(ckpt), "iteration": cfg.get("iteration"), "episodes": len(seeds),
             "eval_seed": eval_seed, "max_episode_steps": horizon, "seeds": seeds,
-            "ever_true": {k: ever[k] / len(seeds) for k in sorted(ever)}}
+            "ever_true": {k: counts[k] / len(seeds) for k in sorted(names)}}
 
 
 def main() -> int:

@@ -17,7 +17,7 @@ from safetensors.torch import load_file
 
 from dpr_data.loaders import DataError
 
-from ..checkpoint import resolve_run_checkpoint
+from ..checkpoint import resolve_run_checkpoint, run_folder
 from .envs import make_envs, state_obs
 from .evaluate import eval_seeds, run_eval
 from .networks import GaussianPolicy
@@ -85,7 +85,7 @@ def evaluate_run(cmd) -> tuple[dict, Path]:
     opts = cmd.evaluation
     ckpt = resolve(Path(cmd.policy), cmd.checkpoint)
     policy, cfg = load_state_policy(ckpt)
-    run_dir = ckpt.parent.parent if ckpt.parent.name == "checkpoints" else ckpt
+    run_dir = run_folder(ckpt)
     dataset = Path(cmd.demos) if cmd.demos else run_dir / "dataset"
     seeds = eval_seeds(dataset, opts.episodes, opts.eval_seed)
     horizon = opts.max_episode_steps or int(cfg["max_episode_steps"])
