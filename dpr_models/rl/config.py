@@ -59,6 +59,11 @@ class RLConfig:
     policy; rlpd: the squared error of its action to the demos')."""
     demo_decay: float = 0.95
     """lambda1: the demo term is weighted lambda0 * lambda1^k at iteration k."""
+    demo_resets: float = 0.0
+    """Share of training episodes that start from a demo state (a uniformly drawn step of a replayed demo: its
+    simulator state and observation) instead of the task's initial distribution: demo resets, as in Nair et al.
+    2018, for tasks whose later stages the policy rarely reaches (dapg, rlpd; physx_cpu). Evaluation always starts
+    from the task's own initial states. 0: off."""
     obs_norm: Literal["auto", "online", "demos"] = "auto"
     """Observation normaliser: online (running statistics of every rollout), demos (the demo states' statistics,
     then frozen: a warm-started off-policy actor keeps the inputs it was fitted on), auto (demos for rlpd, online
@@ -131,6 +136,13 @@ class RLConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be in (0, 1], got {getattr(self, name)}")
         if not self.lr > 0 or not self.clip > 0:
             raise ValueError(f"--lr and --clip must be > 0, got {self.lr} and {self.clip}")
+        if not 0.0 <= self.demo_resets <= 1.0:
+            raise ValueError(f"--demo-resets is a share of episodes, in [0, 1], got {self.demo_resets}")
+        if self.demo_resets > 0 and self.algo in ("ppo", "sac"):
+            raise ValueError(f"--demo-resets starts episodes from demo states: --algo {self.algo} learns from scratch "
+                             "(use dapg or rlpd)")
+        if self.demo_resets > 0 and self.sim_backend == "physx_cuda":
+            raise ValueError("--demo-resets runs on physx_cpu envs for now (not yet written for batched GPU envs)")
         if self.sim_backend == "physx_cpu" and self.num_envs != 1:
             raise ValueError(f"--num-envs {self.num_envs}: ManiSkill runs one env per process on physx_cpu; use "
                              "--workers N for N env processes (or --sim-backend physx_cuda for batched GPU envs)")

@@ -1,7 +1,8 @@
 """Demo transitions for the expert: each train trajectory of a demos folder replayed from its seed in a state env
 (the shards hold images and proprioception, not the simulator's state), in the demos' own control mode.
 
-A replay that does not succeed is left out (its states are not the demo's); the count is reported. The result
+A replay that does not succeed is left out (its states are not the demo's); the count is reported. Each
+transition keeps the simulator's state before its action as well (where `--demo-resets` starts episodes). The result
 is cached in RUN/demos.safetensors, so a resumed run never replays again.
 """
 
@@ -32,13 +33,16 @@ class DemoTransitions:
     terminated: torch.Tensor  # (M,) bool: the replay succeeded at that step
     trajectories: int        # replayed to success
     replayed: int            # replayed in all
+    states: torch.Tensor | None = None  # (M, S) the simulator's state before each action (env.get_state(); None in
+                                        # a cache replayed before demo resets existed)
 
     def __len__(self) -> int:
         return len(self.actions)
 
     def save(self, path: Path) -> None:
         tmp = path.with_name(f".{path.name}.tmp")
-        t = {k: getattr(self, k).contiguous() for k in ("obs", "actions", "rewards", "next_obs", "terminated")}
+        t = {k: getattr(self, k).contiguous() for k in ("obs", "actions", "rewards", "next_obs", "terminated", "states")
+             if getattr(self, k) is not None}
         save_file(t, str(tmp), metadata={"trajectories": str(self.trajectories), "replayed": str(self.replayed)})
         tmp.replace(path)
 
@@ -72,7 +76,7 @@ def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = Tru
         raise DataError(f"{demos}: no train trajectory records its episode seed (nothing to replay)")
     longest = max(len(t.actions) for t in trajs)
     env = make_state_env(task, control_mode, longest + 1, d.robot)
-    cols: dict[str, list] = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminated")}
+    cols: dict[str, list] = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminated", "states")}
     ok = 0
     try:
         for t in tqdm(trajs, desc=f"replay {task} demos", unit="traj", disable=not progress, dynamic_ncols=True):
@@ -84,6 +88,7 @@ def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = Tru
             rows = {k: [] for k in cols}
             succeeded = False
             for a in t.actions:
+                rows["states"].append(env.unwrapped.get_state()[0].cpu().numpy())
                 nxt, r, term, _, info = env.step(torch.from_numpy(np.clip(a, -1, 1))[None])
                 nxt = nxt.cpu().numpy()[0]
                 s = bool(np.asarray(info["success"].cpu()).reshape(-1)[0])
@@ -110,8 +115,9 @@ def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = Tru
         actions=torch.from_numpy(np.stack(cols["actions"]).astype(np.float32)),
         rewards=torch.tensor(cols["rewards"], dtype=torch.float32),
         next_obs=torch.from_numpy(np.stack(cols["next_obs"]).astype(np.float32)),
-        terminated=torch.tensor(cols["terminated"], dtype=torch.bool), trajectories=ok, replayed=len(trajs))
-    for k in ("obs", "next_obs"):
+        terminated=torch.tensor(cols["terminated"], dtype=torch.bool), trajectories=ok, replayed=len(trajs),
+        states=torch.from_numpy(np.stack(cols["states"]).astype(np.float32)))
+    for k in ("obs", "next_obs", "states"):
         bad = ~torch.isfinite(getattr(out, k)).all(1)
         if bad.any():
             raise DataError(f"{demos}: a replayed demo state is not finite (transition {int(bad.nonzero()[0])})")

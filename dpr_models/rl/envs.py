@@ -39,12 +39,48 @@ def state_obs(env) -> np.ndarray:
     return obs.detach().cpu().numpy() if isinstance(obs, torch.Tensor) else np.asarray(obs)
 
 
+@dataclass(frozen=True)
+class DemoStarts:
+    """Demo resets (Nair et al. 2018): a training episode starts with probability `share` from a uniformly drawn
+    demo transition's simulator state instead of the task's own initial state, and sees the observation the replay
+    recorded there (a contact-based flag such as PickCube's is_grasped is only recomputed by the next physics step)."""
+
+    states: np.ndarray  # (K, S) float32: env.get_state() before each demo action
+    obs: np.ndarray     # (K, D) float32: the state observation at the same moment
+    share: float        # in (0, 1]
+
+
+def _demo_start_wrapper():
+    import gymnasium as gym
+
+    class DemoStartWrapper(gym.Wrapper):
+        """Over CPUGymWrapper: after each reset, maybe move the scene to a demo state (DemoStarts). The draws come
+        from a generator seeded by the reset's seed (autoresets go on drawing from it): deterministic per seed."""
+
+        def __init__(self, env, starts: DemoStarts):
+            super().__init__(env)
+            self.starts, self.rng = starts, np.random.default_rng(0)
+
+        def reset(self, *, seed=None, options=None):
+            obs, info = self.env.reset(seed=seed, options=options)
+            if seed is not None:
+                self.rng = np.random.default_rng([int(seed), 0xD3])
+            if self.rng.random() < self.starts.share:
+                i = int(self.rng.integers(len(self.starts.states)))
+                self.env.unwrapped.set_state(torch.from_numpy(self.starts.states[i][None]))
+                obs = self.starts.obs[i].copy()
+            return obs, info
+
+    return DemoStartWrapper
+
+
 class _CpuFactory:
     """Picklable env constructor for the worker processes (one torch thread each: one process per core), run
     in the main process's environment of the moment the envs start."""
 
-    def __init__(self, task: str, control_mode: str, max_episode_steps: int, robot: str | None):
-        self.args = (task, control_mode, max_episode_steps, robot)
+    def __init__(self, task: str, control_mode: str, max_episode_steps: int, robot: str | None,
+                 starts: DemoStarts | None = None):
+        self.args, self.starts = (task, control_mode, max_episode_steps, robot), starts
         self.environ, self.creator = dict(os.environ), os.getpid()
 
     def __call__(self):
@@ -53,7 +89,8 @@ class _CpuFactory:
         if os.getpid() != self.creator:  # gymnasium also builds one in the creating process, for its spaces:
             loaders.adopt_environment(self.environ)  # that one leaves the process as it was
             torch.set_num_threads(1)
-        return CPUGymWrapper(make_state_env(*self.args))
+        env = CPUGymWrapper(make_state_env(*self.args))
+        return env if self.starts is None else _demo_start_wrapper()(env, self.starts)
 
 
 @dataclass
@@ -71,14 +108,14 @@ class CpuEnvs:
     SAPIEN and torch start clean, the simulator imported there once)."""
 
     def __init__(self, task: str, control_mode: str, max_episode_steps: int, n: int, device: torch.device,
-                 robot: str | None = ROBOT):
+                 robot: str | None = ROBOT, starts: DemoStarts | None = None):
         from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
         loaders.check_task(task)  # one line for an unknown task or missing assets, before any process starts
         self.device, self.num_envs = device, n
         try:
             loaders.process_context((loaders.SIMULATOR, __name__))
-            self.env = AsyncVectorEnv([_CpuFactory(task, control_mode, max_episode_steps, robot)] * n,
+            self.env = AsyncVectorEnv([_CpuFactory(task, control_mode, max_episode_steps, robot, starts)] * n,
                                       context="forkserver", autoreset_mode=AutoresetMode.SAME_STEP)
         except Exception as e:  # noqa: BLE001 - a worker that cannot build its env: its message, in one line
             raise DataError(f"{task}: an env process could not start ({type(e).__name__}: {e})".splitlines()[0]) from None
@@ -158,7 +195,10 @@ class GpuEnvs:
 
 
 def make_envs(task: str, control_mode: str, max_episode_steps: int, n: int, sim_backend: str, device: torch.device,
-              robot: str | None = ROBOT):
+              robot: str | None = ROBOT, starts: DemoStarts | None = None):
+    """`starts`: demo resets for training envs (physx_cpu; RLConfig refuses them on physx_cuda)."""
     os.environ.setdefault("LP_NUM_THREADS", "1")
-    cls = GpuEnvs if sim_backend == "physx_cuda" else CpuEnvs
-    return cls(task, control_mode, max_episode_steps, n, device, robot)
+    if sim_backend == "physx_cuda":
+        assert starts is None, "demo resets run on physx_cpu envs"
+        return GpuEnvs(task, control_mode, max_episode_steps, n, device, robot)
+    return CpuEnvs(task, control_mode, max_episode_steps, n, device, robot, starts)

@@ -42,7 +42,7 @@ from ..devices import resolve_device
 from . import ppo
 from .config import RESUMABLE, RLConfig
 from .demos import DemoTransitions, check_demos, replay_demos
-from .envs import ROBOT, make_envs
+from .envs import ROBOT, DemoStarts, make_envs
 from .evaluate import eval_seeds, run_eval
 from .networks import GaussianPolicy, NonFinite, ValueNet
 from .sac import FIELDS, SAC, Replay
@@ -205,13 +205,19 @@ def train(cfg: RLConfig) -> dict:
     else:
         demos = replay_demos(Path(cfg.demos), cfg.task, control_mode, cfg.progress)
         demos.save(demo_file)
+    starts = None
+    if cfg.demo_resets > 0:
+        if demos.states is None:
+            raise ValueError(f"{demo_file}: holds no simulator states (replayed before --demo-resets existed); delete it "
+                             "to replay the demos again")
+        starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), cfg.demo_resets)
     threads = torch.get_num_threads()
     if cfg.sim_backend == "physx_cpu":  # the learner takes one core, the env processes the others (and a
         torch.set_num_threads(1)        # caller in the same process gets its thread count back at the end)
     envs = None
     eval_envs = None
     try:
-        envs = make_envs(cfg.task, control_mode, cfg.max_episode_steps, cfg.envs, cfg.sim_backend, device)
+        envs = make_envs(cfg.task, control_mode, cfg.max_episode_steps, cfg.envs, cfg.sim_backend, device, starts=starts)
         if envs.obs_dim != demos.obs.shape[1] or envs.act_dim != demos.actions.shape[1]:
             raise ValueError(f"{cfg.demos}: demo states/actions are {demos.obs.shape[1]}/{demos.actions.shape[1]}-D, the "
                              f"env's {envs.obs_dim}/{envs.act_dim}-D")

@@ -144,6 +144,9 @@ def test_bad_input_is_one_line_and_creates_nothing(ms3_demos, tmp_path, capsys, 
     (["--num-envs", "4"], "one env per process on physx_cpu"),
     (["--gamma", "1.5"], "--gamma must be in (0, 1]"),
     (["--workers", "0"], "--workers must be >= 1"),
+    (["--demo-resets", "1.5"], "--demo-resets is a share of episodes, in [0, 1]"),
+    (["--demo-resets", "0.5", "--algo", "ppo"], "--algo ppo learns from scratch"),
+    (["--demo-resets", "0.5", "--sim-backend", "physx_cuda"], "not yet written for batched GPU envs"),
 ])
 def test_bad_options_are_refused_while_parsing(ms3_demos, tmp_path, capsys, extra, message):
     with pytest.raises(SystemExit) as e:  # tyro's one boxed message, exit 2
@@ -222,3 +225,57 @@ def test_resume_from_another_working_directory_and_refusing_other_demos(dapg_run
     assert main(["dapg", "--demos", str(other), *args]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--demos" in err[-1] and "the run has" in err[-1]
+
+
+def test_demo_resets_put_the_scene_in_a_demo_state(dapg_run):
+    """In one process: a reset moved to a demo transition's state shows that transition's observation, the scene
+    really is there (its state observation matches; the rest of the demo's actions replay to success from it),
+    the draw is deterministic per seed, and share 0 leaves the task's own reset alone."""
+    from dpr_data.loaders import demo_info
+    from dpr_models.rl.demos import DemoTransitions
+    from dpr_models.rl.envs import ROBOT, DemoStarts, _CpuFactory, state_obs
+
+    demos = DemoTransitions.load(dapg_run / "demos.safetensors")
+    assert demos.states is not None and demos.states.shape[0] == len(demos) and torch.isfinite(demos.states).all()
+    mode = demo_info(dapg_run / "dataset", "train").control_mode
+    starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), 1.0)
+    env, plain = (_CpuFactory("PickCube-v1", mode, 200, ROBOT, s)() for s in (starts, None))
+    try:
+        obs, _ = env.reset(seed=11)
+        (i,) = np.flatnonzero((demos.obs.numpy() == obs).all(1))[:1]
+        here = state_obs(env.unwrapped)[0]
+        assert np.isclose(here, obs, atol=1e-5).sum() >= len(obs) - 1  # all but the contact flag, before a step
+        torch.testing.assert_close(env.unwrapped.get_state()[0], demos.states[i])
+        end = int(np.flatnonzero(demos.terminated.numpy()[i:])[0]) + i
+        for a in demos.actions[i:end + 1].numpy():
+            _, _, term, _, info = env.step(a)
+        assert term and info["success"]
+        again, _ = env.reset(seed=11)
+        np.testing.assert_array_equal(again, obs)
+        assert not (demos.obs.numpy() == plain.reset(seed=11)[0]).all(1).any()  # the task's own initial state
+        env.starts = DemoStarts(starts.states, starts.obs, 0.0)
+        np.testing.assert_allclose(env.reset(seed=11)[0], plain.reset(seed=11)[0], atol=1e-6)
+    finally:
+        env.close()
+        plain.close()
+
+
+def test_demo_resets_reach_the_env_processes_and_their_autoresets(dapg_run):
+    from dpr_data.loaders import demo_info
+    from dpr_models.rl.demos import DemoTransitions
+    from dpr_models.rl.envs import DemoStarts, make_envs
+
+    demos = DemoTransitions.load(dapg_run / "demos.safetensors")
+    mode = demo_info(dapg_run / "dataset", "train").control_mode
+    envs = make_envs("PickCube-v1", mode, 3, 2, "physx_cpu", torch.device("cpu"),
+                     starts=DemoStarts(demos.states.numpy(), demos.obs.numpy(), 1.0))
+    known = demos.obs.numpy()
+    try:
+        obs = envs.reset([1, 2]).numpy()
+        assert all((known == o).all(1).any() for o in obs)
+        for _ in range(3):  # horizon 3: both envs end and reset themselves in the third step
+            st = envs.step(torch.zeros(2, envs.act_dim))
+        assert bool((st.terminated | st.truncated).all())
+        assert all((known == o).all(1).any() for o in st.obs.numpy())
+    finally:
+        envs.close()
