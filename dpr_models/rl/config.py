@@ -64,6 +64,16 @@ class RLConfig:
     simulator state and observation) instead of the task's initial distribution: demo resets, as in Nair et al.
     2018, for tasks whose later stages the policy rarely reaches (dapg, rlpd; physx_cpu). Evaluation always starts
     from the task's own initial states. 0: off."""
+    demo_reset_mode: Literal["uniform", "reverse"] = "uniform"
+    """Which demo state a demo-started episode begins from: uniform (any step of any demo), or reverse (RFCL's
+    reverse curriculum: each demo's start begins at its last step and moves --reverse-step steps back once
+    episodes started there succeed in --reverse-threshold of the last --reverse-window)."""
+    reverse_step: int = 5
+    """Steps a demo's start moves back once mastered (reverse)."""
+    reverse_threshold: float = 0.75
+    """Success share over the last --reverse-window episodes from a demo's start that moves it back (reverse)."""
+    reverse_window: int = 4
+    """Episodes from a demo's current start that decide whether it moves back (reverse)."""
     obs_norm: Literal["auto", "online", "demos"] = "auto"
     """Observation normaliser: online (running statistics of every rollout), demos (the demo states' statistics,
     then frozen: a warm-started off-policy actor keeps the inputs it was fitted on), auto (demos for rlpd, online
@@ -121,7 +131,7 @@ class RLConfig:
     def __post_init__(self) -> None:
         for name in ("max_episode_steps", "total_env_steps", "steps_per_iteration", "workers", "num_envs", "hidden",
                      "update_epochs", "minibatch_size", "batch_size", "buffer_size", "eval_episodes", "eval_workers",
-                     "bc_batch_size"):
+                     "bc_batch_size", "reverse_step", "reverse_window"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.minibatch_size < 2 or self.batch_size < 2:
@@ -131,7 +141,7 @@ class RLConfig:
                      "ent_coef", "target_kl", "updates_per_step"):
             if getattr(self, name) < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
-        for name in ("gamma", "gae_lambda", "demo_decay", "tau"):
+        for name in ("gamma", "gae_lambda", "demo_decay", "tau", "reverse_threshold"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"--{name.replace('_', '-')} must be in (0, 1], got {getattr(self, name)}")
         if not self.lr > 0 or not self.clip > 0:
@@ -141,6 +151,8 @@ class RLConfig:
         if self.demo_resets > 0 and self.algo in ("ppo", "sac"):
             raise ValueError(f"--demo-resets starts episodes from demo states: --algo {self.algo} learns from scratch "
                              "(use dapg or rlpd)")
+        if self.demo_reset_mode == "reverse" and self.demo_resets == 0:
+            raise ValueError("--demo-reset-mode reverse needs --demo-resets > 0 (the share of episodes it starts)")
         if self.demo_resets > 0 and self.sim_backend == "physx_cuda":
             raise ValueError("--demo-resets runs on physx_cpu envs for now (not yet written for batched GPU envs)")
         if self.sim_backend == "physx_cpu" and self.num_envs != 1:

@@ -41,13 +41,30 @@ def state_obs(env) -> np.ndarray:
 
 @dataclass(frozen=True)
 class DemoStarts:
-    """Demo resets (Nair et al. 2018): a training episode starts with probability `share` from a uniformly drawn
-    demo transition's simulator state instead of the task's own initial state, and sees the observation the replay
-    recorded there (a contact-based flag such as PickCube's is_grasped is only recomputed by the next physics step)."""
+    """Demo resets (Nair et al. 2018): a training episode starts with probability `share` from a demo
+    transition's simulator state instead of the task's own initial state, and sees the observation the replay
+    recorded there (a contact-based flag such as PickCube's is_grasped is only recomputed by the next physics
+    step). Which transition: uniform over all of them, or (`pointers` given: the reverse curriculum) the current
+    start of a uniformly drawn demo, set by the training process (dpr_models.rl.curriculum)."""
 
     states: np.ndarray  # (K, S) float32: env.get_state() before each demo action
     obs: np.ndarray     # (K, D) float32: the state observation at the same moment
+    first: np.ndarray   # (J,) int64: index of each demo's first transition (demos are contiguous, in order)
     share: float        # in (0, 1]
+    reverse: bool = False
+
+    @property
+    def lengths(self) -> np.ndarray:
+        return np.diff(np.append(self.first, len(self.states)))
+
+    def draw(self, rng: np.random.Generator, pointers: np.ndarray | None) -> tuple[int, int]:
+        """(demo, step) of a new demo start."""
+        if self.reverse:
+            j = int(rng.integers(len(self.first)))
+            return j, int(pointers[j])
+        i = int(rng.integers(len(self.states)))
+        j = int(np.searchsorted(self.first, i, side="right") - 1)
+        return j, i - int(self.first[j])
 
 
 def _demo_start_wrapper():
@@ -55,20 +72,28 @@ def _demo_start_wrapper():
 
     class DemoStartWrapper(gym.Wrapper):
         """Over CPUGymWrapper: after each reset, maybe move the scene to a demo state (DemoStarts). The draws come
-        from a generator seeded by the reset's seed (autoresets go on drawing from it): deterministic per seed."""
+        from a generator seeded by the reset's seed (autoresets go on drawing from it): deterministic per seed.
+        The reset's info says where the episode began (`demo`, `demo_step`; demo -1: the task's own start)."""
 
         def __init__(self, env, starts: DemoStarts):
             super().__init__(env)
             self.starts, self.rng = starts, np.random.default_rng(0)
+            self.pointers = starts.lengths - 1 if starts.reverse else None
+
+        def set_pointers(self, pointers) -> None:
+            self.pointers = np.asarray(pointers, np.int64)
 
         def reset(self, *, seed=None, options=None):
             obs, info = self.env.reset(seed=seed, options=options)
             if seed is not None:
                 self.rng = np.random.default_rng([int(seed), 0xD3])
+            info = {**info, "demo": -1, "demo_step": -1}
             if self.rng.random() < self.starts.share:
-                i = int(self.rng.integers(len(self.starts.states)))
+                j, step = self.starts.draw(self.rng, self.pointers)
+                i = int(self.starts.first[j]) + step
                 self.env.unwrapped.set_state(torch.from_numpy(self.starts.states[i][None]))
                 obs = self.starts.obs[i].copy()
+                info.update(demo=j, demo_step=step)
             return obs, info
 
     return DemoStartWrapper
@@ -101,6 +126,8 @@ class Step:
     truncated: torch.Tensor    # (N,) bool: the horizon
     success: torch.Tensor      # (N,) bool
     final_obs: torch.Tensor    # (N, D): the last observation of an ended episode, else obs
+    origin: np.ndarray | None = None  # (N, 2) int: (demo, step) the ended (else ongoing) episode began at; -1: the
+                                      # task's own start (None: no demo resets)
 
 
 class CpuEnvs:
@@ -112,7 +139,8 @@ class CpuEnvs:
         from gymnasium.vector import AsyncVectorEnv, AutoresetMode
 
         loaders.check_task(task)  # one line for an unknown task or missing assets, before any process starts
-        self.device, self.num_envs = device, n
+        self.device, self.num_envs, self.starts = device, n, starts
+        self._origin = np.full((n, 2), -1, np.int64)
         try:
             loaders.process_context((loaders.SIMULATOR, __name__))
             self.env = AsyncVectorEnv([_CpuFactory(task, control_mode, max_episode_steps, robot, starts)] * n,
@@ -125,8 +153,23 @@ class CpuEnvs:
     def _t(self, x, dtype=torch.float32) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x), dtype=dtype, device=self.device)
 
+    def _origins(self, info: dict, which: np.ndarray) -> None:
+        if self.starts is not None and "demo" in info:
+            for i in np.flatnonzero(which & info["_demo"]):
+                self._origin[i] = (info["demo"][i], info["demo_step"][i])
+
+    @property
+    def origins(self) -> np.ndarray:
+        """(N, 2): where each env's current episode (just begun where one ended) began; see Step.origin."""
+        return self._origin.copy()
+
+    def set_demo_pointers(self, pointers: np.ndarray) -> None:
+        """The reverse curriculum's current start of each demo, for every env process."""
+        self.env.call("set_pointers", np.asarray(pointers, np.int64))
+
     def reset(self, seeds: list[int], reconfigure: bool = False) -> torch.Tensor:
-        obs, _ = self.env.reset(seed=[int(s) for s in seeds], options={"reconfigure": True} if reconfigure else None)
+        obs, info = self.env.reset(seed=[int(s) for s in seeds], options={"reconfigure": True} if reconfigure else None)
+        self._origins(info, np.ones(self.num_envs, bool))
         return self._t(obs)
 
     def step_async(self, actions: torch.Tensor) -> None:
@@ -136,12 +179,14 @@ class CpuEnvs:
         obs, reward, term, trunc, info = self.env.step_wait()
         final = np.array(obs, copy=True)
         success = np.asarray(info.get("success", np.zeros(self.num_envs, bool)), bool).copy()
+        origin = None if self.starts is None else self._origin.copy()  # where the step's episodes began
         if "final_obs" in info:
             for i in np.flatnonzero(info["_final_obs"]):
                 final[i] = info["final_obs"][i]
                 success[i] = bool(info["final_info"]["success"][i])
+            self._origins(info, np.asarray(info["_final_obs"], bool))  # the new episodes'
         return Step(self._t(obs), self._t(reward), self._t(term, torch.bool), self._t(trunc, torch.bool),
-                    self._t(success, torch.bool), self._t(final))
+                    self._t(success, torch.bool), self._t(final), origin)
 
     def step(self, actions: torch.Tensor) -> Step:
         self.step_async(actions)

@@ -24,6 +24,7 @@ import shutil
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
@@ -41,6 +42,7 @@ from ..checkpoint import (
 from ..devices import resolve_device
 from . import ppo
 from .config import RESUMABLE, RLConfig
+from .curriculum import ReverseCurriculum
 from .demos import DemoTransitions, check_demos, replay_demos
 from .envs import ROBOT, DemoStarts, make_envs
 from .evaluate import eval_seeds, run_eval
@@ -50,6 +52,7 @@ from .sac import FIELDS, SAC, Replay
 log = logging.getLogger(__name__)
 KIND = "dpr-rl-expert"  # config.json's kind: what eval, collect-demos and --resume recognise
 METRICS = ("iteration", "env_steps", "seconds", "episodes", "return", "train_success", "success_rate", "demo_weight",
+           "demo_episodes", "demo_start_success", "curriculum_remaining",
            "bc_loss", "pg_loss", "value_loss", "demo_loss", "entropy", "approx_kl", "critic_loss", "actor_loss", "alpha",
            "env_steps_per_s")
 
@@ -210,7 +213,13 @@ def train(cfg: RLConfig) -> dict:
         if demos.states is None:
             raise ValueError(f"{demo_file}: holds no simulator states (replayed before --demo-resets existed); delete it "
                              "to replay the demos again")
-        starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), cfg.demo_resets)
+        ends = torch.nonzero(demos.terminated).flatten().numpy()  # each replayed demo's last transition, in order
+        first = np.concatenate([[0], ends[:-1] + 1]).astype(np.int64)
+        starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), first, cfg.demo_resets,
+                            reverse=cfg.demo_reset_mode == "reverse")
+    curriculum = None
+    if starts is not None and starts.reverse:
+        curriculum = ReverseCurriculum(starts.lengths, cfg.reverse_step, cfg.reverse_threshold, cfg.reverse_window)
     threads = torch.get_num_threads()
     if cfg.sim_backend == "physx_cpu":  # the learner takes one core, the env processes the others (and a
         torch.set_num_threads(1)        # caller in the same process gets its thread count back at the end)
@@ -241,6 +250,8 @@ def train(cfg: RLConfig) -> dict:
                         f.unlink()  # the killed iteration's transitions: redone
                     else:
                         replay.add(**_load(f, "; delete it and the checkpoints after it, or start a new run"))
+            if curriculum is not None and "curriculum" in state:
+                curriculum.load_state_dict(state["curriculum"])
             best = state.get("best")
             if best is not None:  # a kill between `last` and `best` moving: both as the state says
                 link(ckpts, "best", best["checkpoint"])
@@ -314,6 +325,8 @@ def train(cfg: RLConfig) -> dict:
                              "demo_weight": cfg.demo_weight_at(0)}, state, last=False)
             log.info("bc warm start: %s", row)
         t_base = time.perf_counter() - state["seconds"]
+        if curriculum is not None:
+            envs.set_demo_pointers(curriculum.pointers)
         obs = envs.reset([int(torch.randint(2**31 - 1, (1,), generator=gen)) + i for i in range(envs.num_envs)])
         per_env = max(1, cfg.steps_per_iteration // envs.num_envs)
         bar = tqdm(total=cfg.total_env_steps, initial=min(state["env_steps"], cfg.total_env_steps), unit="step",
@@ -376,7 +389,7 @@ def train(cfg: RLConfig) -> dict:
             k = state["iteration"] + 1
             w = cfg.demo_weight_at(k)
             t_it = time.perf_counter()
-            ep_returns, ep_success = [], []
+            ep_returns, ep_success, demo_success = [], [], []
 
             def on_step(st):
                 if not torch.isfinite(st.obs).all() or not torch.isfinite(st.reward).all():
@@ -385,13 +398,23 @@ def train(cfg: RLConfig) -> dict:
                 done = (st.terminated | st.truncated).cpu()
                 for i in torch.nonzero(done).flatten().tolist():
                     ep_returns.append(float(running_ret[i]))
-                    ep_success.append(bool(st.success[i]))
                     running_ret[i] = 0.0
+                    ok = bool(st.success[i])
+                    if st.origin is not None and st.origin[i, 0] >= 0:  # begun from a demo state
+                        demo_success.append(ok)
+                        if curriculum is not None:
+                            curriculum.record(int(st.origin[i, 0]), int(st.origin[i, 1]), ok)
+                    else:
+                        ep_success.append(ok)
 
             try:
                 stats = on_policy_iteration(w, on_step) if cfg.on_policy else off_policy_iteration(k, w, on_step)
             except NonFinite as e:
                 raise NonFinite(f"iteration {k}: {e}; stopped, {ckpts / 'last'} is intact") from None
+            if curriculum is not None:
+                if curriculum.advance():
+                    envs.set_demo_pointers(curriculum.pointers)
+                state["curriculum"] = curriculum.state_dict()
             steps = per_env * envs.num_envs
             state["iteration"], state["env_steps"] = k, state["env_steps"] + steps
             state["episodes"] = state.get("episodes", 0) + len(ep_returns)
@@ -400,6 +423,9 @@ def train(cfg: RLConfig) -> dict:
                    "episodes": len(ep_returns), "demo_weight": w,
                    "return": sum(ep_returns) / len(ep_returns) if ep_returns else None,
                    "train_success": sum(ep_success) / len(ep_success) if ep_success else None,
+                   "demo_episodes": len(demo_success) if starts is not None else None,
+                   "demo_start_success": sum(demo_success) / len(demo_success) if demo_success else None,
+                   "curriculum_remaining": curriculum.remaining() if curriculum is not None else None,
                    "env_steps_per_s": steps / (time.perf_counter() - t_it), **stats}
             finish(k, row, state, last=state["env_steps"] >= cfg.total_env_steps)
             bar.update(steps)

@@ -147,6 +147,7 @@ def test_bad_input_is_one_line_and_creates_nothing(ms3_demos, tmp_path, capsys, 
     (["--demo-resets", "1.5"], "--demo-resets is a share of episodes, in [0, 1]"),
     (["--demo-resets", "0.5", "--algo", "ppo"], "--algo ppo learns from scratch"),
     (["--demo-resets", "0.5", "--sim-backend", "physx_cuda"], "not yet written for batched GPU envs"),
+    (["--demo-reset-mode", "reverse"], "needs --demo-resets > 0"),
 ])
 def test_bad_options_are_refused_while_parsing(ms3_demos, tmp_path, capsys, extra, message):
     with pytest.raises(SystemExit) as e:  # tyro's one boxed message, exit 2
@@ -238,7 +239,7 @@ def test_demo_resets_put_the_scene_in_a_demo_state(dapg_run):
     demos = DemoTransitions.load(dapg_run / "demos.safetensors")
     assert demos.states is not None and demos.states.shape[0] == len(demos) and torch.isfinite(demos.states).all()
     mode = demo_info(dapg_run / "dataset", "train").control_mode
-    starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), 1.0)
+    starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), first_steps(demos), 1.0)
     env, plain = (_CpuFactory("PickCube-v1", mode, 200, ROBOT, s)() for s in (starts, None))
     try:
         obs, _ = env.reset(seed=11)
@@ -253,7 +254,7 @@ def test_demo_resets_put_the_scene_in_a_demo_state(dapg_run):
         again, _ = env.reset(seed=11)
         np.testing.assert_array_equal(again, obs)
         assert not (demos.obs.numpy() == plain.reset(seed=11)[0]).all(1).any()  # the task's own initial state
-        env.starts = DemoStarts(starts.states, starts.obs, 0.0)
+        env.starts = DemoStarts(starts.states, starts.obs, starts.first, 0.0)
         np.testing.assert_allclose(env.reset(seed=11)[0], plain.reset(seed=11)[0], atol=1e-6)
     finally:
         env.close()
@@ -261,21 +262,86 @@ def test_demo_resets_put_the_scene_in_a_demo_state(dapg_run):
 
 
 def test_demo_resets_reach_the_env_processes_and_their_autoresets(dapg_run):
+    """Through the env processes: uniform starts, then the reverse curriculum's starts, which move when the
+    training process moves them; every step says where its episodes began."""
     from dpr_data.loaders import demo_info
     from dpr_models.rl.demos import DemoTransitions
     from dpr_models.rl.envs import DemoStarts, make_envs
 
     demos = DemoTransitions.load(dapg_run / "demos.safetensors")
     mode = demo_info(dapg_run / "dataset", "train").control_mode
-    envs = make_envs("PickCube-v1", mode, 3, 2, "physx_cpu", torch.device("cpu"),
-                     starts=DemoStarts(demos.states.numpy(), demos.obs.numpy(), 1.0))
+    first = first_steps(demos)
     known = demos.obs.numpy()
-    try:
-        obs = envs.reset([1, 2]).numpy()
-        assert all((known == o).all(1).any() for o in obs)
-        for _ in range(3):  # horizon 3: both envs end and reset themselves in the third step
-            st = envs.step(torch.zeros(2, envs.act_dim))
-        assert bool((st.terminated | st.truncated).all())
-        assert all((known == o).all(1).any() for o in st.obs.numpy())
-    finally:
-        envs.close()
+    for reverse in (False, True):
+        starts = DemoStarts(demos.states.numpy(), known, first, 1.0, reverse=reverse)
+        envs = make_envs("PickCube-v1", mode, 3, 2, "physx_cpu", torch.device("cpu"), starts=starts)
+        try:
+            obs = envs.reset([1, 2]).numpy()
+            began = envs.origins
+            for o, (j, step) in zip(obs, began):
+                np.testing.assert_array_equal(o, known[first[j] + step])  # the state it says it began at
+                if reverse:
+                    assert step == starts.lengths[j] - 1  # the curriculum's first start: the demo's last step
+            if reverse:
+                envs.set_demo_pointers(np.zeros(len(first), np.int64))  # every start moved to the demo's first step
+            ended = 0
+            for _ in range(3):  # horizon 3: each env ends (at its success or the horizon) and resets itself
+                st = envs.step(torch.zeros(2, envs.act_dim))
+                now = envs.origins
+                for i in np.flatnonzero((st.terminated | st.truncated).numpy()):
+                    ended += 1
+                    np.testing.assert_array_equal(st.origin[i], began[i])  # the ended episode's origin
+                    j, step = now[i]
+                    np.testing.assert_array_equal(st.obs[i].numpy(), known[first[j] + step])  # the new one's
+                    assert step == 0 or not reverse
+                began = now
+            assert ended >= 2
+        finally:
+            envs.close()
+
+
+def test_reverse_curriculum_moves_a_mastered_start_back_and_resumes():
+    from dpr_models.rl.curriculum import ReverseCurriculum
+
+    c = ReverseCurriculum(np.array([10, 4]), step=3, threshold=0.75, window=4)
+    assert c.pointers.tolist() == [9, 3] and c.remaining() == 1.0
+    for ok in (True, True, False, True):
+        c.record(0, 9, ok)
+    c.record(0, 5, True)  # not from the current start: ignored
+    for ok in (True, False, False, True):
+        c.record(1, 3, ok)
+    assert c.advance() and c.pointers.tolist() == [6, 3]  # 3 of 4 moves demo 0; 2 of 4 keeps demo 1
+    again = ReverseCurriculum(np.array([10, 4]), step=3, threshold=0.75, window=4)
+    again.load_state_dict(json.loads(json.dumps(c.state_dict())))
+    assert again.pointers.tolist() == [6, 3] and [list(r) for r in again.recent] == [[], [True, False, False, True]]
+    for _ in range(4):
+        again.record(1, 3, True)
+    assert again.advance() and again.pointers.tolist() == [6, 0]  # never before the first step
+    for _ in range(4):
+        again.record(1, 0, True)
+    assert not again.advance() and again.pointers[1] == 0
+
+
+def test_a_reverse_curriculum_run_reports_demo_started_episodes_and_keeps_its_state(ms3_demos, tmp_path):
+    out = tmp_path / "rc"
+    args = ["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out), "--workers", "2",
+            "--demo-resets", "0.5", "--demo-reset-mode", "reverse", "--eval-every", "0", *TINY]
+    assert main([*args, "--total-env-steps", "100"]) == 0
+    assert main([*args, "--total-env-steps", "200", "--resume"]) == 0
+    r = rows(out)
+    assert [int(x["iteration"]) for x in r] == [0, 1, 2]
+    for x in r[1:]:
+        assert int(x["demo_episodes"]) >= 1 and 0.0 <= float(x["curriculum_remaining"]) <= 1.0
+    st = json.loads((out / "checkpoints" / "last" / "state.json").read_text())
+    from dpr_models.rl.demos import DemoTransitions
+
+    demos = DemoTransitions.load(out / "demos.safetensors")
+    lengths = np.diff(np.append(first_steps(demos), len(demos)))
+    assert len(st["curriculum"]["pointers"]) == len(lengths)
+    assert all(0 <= p <= n - 1 for p, n in zip(st["curriculum"]["pointers"], lengths))
+
+
+def first_steps(demos) -> np.ndarray:
+    """Index of each replayed demo's first transition."""
+    ends = torch.nonzero(demos.terminated).flatten().numpy()
+    return np.concatenate([[0], ends[:-1] + 1]).astype(np.int64)
