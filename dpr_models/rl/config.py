@@ -68,6 +68,10 @@ class RLConfig:
     """Which demo state a demo-started episode begins from: uniform (any step of any demo), or reverse (RFCL's
     reverse curriculum: each demo's start begins at its last step and moves --reverse-step steps back once
     episodes started there succeed in --reverse-threshold of the last --reverse-window)."""
+    demo_horizon_ratio: float = 3.0
+    """A demo-started episode is cut after max(10, this x the steps its demo took from that state) rather than
+    the task's horizon (RFCL's dynamic time limits: an episode one step from success does not run 200 steps);
+    0: the task's horizon."""
     reverse_step: int = 5
     """Steps a demo's start moves back once mastered (reverse)."""
     reverse_threshold: float = 0.75
@@ -138,7 +142,7 @@ class RLConfig:
             raise ValueError(f"--minibatch-size and --batch-size must be >= 2 (advantages are standardised per "
                              f"minibatch), got {self.minibatch_size} and {self.batch_size}")
         for name in ("bc_epochs", "learning_starts", "critic_warmup", "eval_every", "keep_checkpoints", "demo_weight",
-                     "ent_coef", "target_kl", "updates_per_step"):
+                     "ent_coef", "target_kl", "updates_per_step", "demo_horizon_ratio"):
             if getattr(self, name) < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
         for name in ("gamma", "gae_lambda", "demo_decay", "tau", "reverse_threshold"):

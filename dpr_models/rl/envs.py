@@ -52,6 +52,8 @@ class DemoStarts:
     first: np.ndarray   # (J,) int64: index of each demo's first transition (demos are contiguous, in order)
     share: float        # in (0, 1]
     reverse: bool = False
+    horizon_ratio: float = 0.0  # > 0: a demo-started episode is cut (truncated) after max(10, ratio x the steps
+                                # its demo took from there), as RFCL's dynamic time limits; 0: the task's horizon
 
     @property
     def lengths(self) -> np.ndarray:
@@ -79,6 +81,14 @@ def _demo_start_wrapper():
             super().__init__(env)
             self.starts, self.rng = starts, np.random.default_rng(0)
             self.pointers = starts.lengths - 1 if starts.reverse else None
+            self.limit = self.t = 0
+
+        def step(self, action):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            self.t += 1
+            if self.limit and self.t >= self.limit:
+                truncated = True
+            return obs, reward, terminated, truncated, info
 
         def set_pointers(self, pointers) -> None:
             self.pointers = np.asarray(pointers, np.int64)
@@ -88,12 +98,15 @@ def _demo_start_wrapper():
             if seed is not None:
                 self.rng = np.random.default_rng([int(seed), 0xD3])
             info = {**info, "demo": -1, "demo_step": -1}
+            self.limit = self.t = 0
             if self.rng.random() < self.starts.share:
                 j, step = self.starts.draw(self.rng, self.pointers)
                 i = int(self.starts.first[j]) + step
                 self.env.unwrapped.set_state(torch.from_numpy(self.starts.states[i][None]))
                 obs = self.starts.obs[i].copy()
                 info.update(demo=j, demo_step=step)
+                if self.starts.horizon_ratio > 0:
+                    self.limit = max(10, int(np.ceil(self.starts.horizon_ratio * (self.starts.lengths[j] - step))))
             return obs, info
 
     return DemoStartWrapper

@@ -216,7 +216,7 @@ def train(cfg: RLConfig) -> dict:
         ends = torch.nonzero(demos.terminated).flatten().numpy()  # each replayed demo's last transition, in order
         first = np.concatenate([[0], ends[:-1] + 1]).astype(np.int64)
         starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), first, cfg.demo_resets,
-                            reverse=cfg.demo_reset_mode == "reverse")
+                            reverse=cfg.demo_reset_mode == "reverse", horizon_ratio=cfg.demo_horizon_ratio)
     curriculum = None
     if starts is not None and starts.reverse:
         curriculum = ReverseCurriculum(starts.lengths, cfg.reverse_step, cfg.reverse_threshold, cfg.reverse_window)

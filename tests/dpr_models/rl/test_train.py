@@ -254,6 +254,15 @@ def test_demo_resets_put_the_scene_in_a_demo_state(dapg_run):
         again, _ = env.reset(seed=11)
         np.testing.assert_array_equal(again, obs)
         assert not (demos.obs.numpy() == plain.reset(seed=11)[0]).all(1).any()  # the task's own initial state
+        env.starts = DemoStarts(starts.states, starts.obs, starts.first, 1.0, horizon_ratio=1.0)
+        env.reset(seed=11)  # the same start, cut after max(10, the steps its demo took from there)
+        j = int(np.searchsorted(starts.first, i, side="right") - 1)
+        limit = max(10, int(starts.lengths[j] - (i - starts.first[j])))
+        for t in range(1, 200):
+            _, _, term, trunc, _ = env.step(np.zeros(env.action_space.shape, np.float32))
+            if term or trunc:
+                break
+        assert term or (trunc and t == limit)
         env.starts = DemoStarts(starts.states, starts.obs, starts.first, 0.0)
         np.testing.assert_allclose(env.reset(seed=11)[0], plain.reset(seed=11)[0], atol=1e-6)
     finally:
