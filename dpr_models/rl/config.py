@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
@@ -60,8 +61,8 @@ class RLConfig:
     demo_decay: float = 0.95
     """lambda1: the demo term is weighted lambda0 * lambda1^k at iteration k."""
     demo_resets: float = 0.0
-    """Share of training episodes that start from a demo state (a uniformly drawn step of a replayed demo: its
-    simulator state and observation) instead of the task's initial distribution: demo resets, as in Nair et al.
+    """Share of training episodes that start from a demo state (a step of a replayed demo, as --demo-reset-mode
+    says: its simulator state and observation) instead of the task's initial distribution: demo resets, as in Nair et al.
     2018, for tasks whose later stages the policy rarely reaches (dapg, rlpd; physx_cpu). Evaluation always starts
     from the task's own initial states. 0: off."""
     demo_reset_mode: Literal["uniform", "reverse"] = "uniform"
@@ -69,9 +70,12 @@ class RLConfig:
     reverse curriculum: each demo's start begins at its last step and moves --reverse-step steps back once
     episodes started there succeed in --reverse-threshold of the last --reverse-window)."""
     demo_horizon_ratio: float = 3.0
-    """A demo-started episode is cut after max(10, this x the steps its demo took from that state) rather than
-    the task's horizon (RFCL's dynamic time limits: an episode one step from success does not run 200 steps);
-    0: the task's horizon."""
+    """A demo-started episode is cut after max(--demo-horizon-min, this x the steps its demo took from that state)
+    rather than the task's horizon (RFCL's dynamic time limits: an episode one step from success does not run 200
+    steps); 0: the task's horizon."""
+    demo_horizon_min: int = 40
+    """The shortest time limit of a demo-started episode (StackCube's warm-started policy, one step from success,
+    succeeded after 0-30 steps)."""
     reverse_step: int = 5
     """Steps a demo's start moves back once mastered (reverse)."""
     reverse_threshold: float = 0.75
@@ -142,9 +146,9 @@ class RLConfig:
             raise ValueError(f"--minibatch-size and --batch-size must be >= 2 (advantages are standardised per "
                              f"minibatch), got {self.minibatch_size} and {self.batch_size}")
         for name in ("bc_epochs", "learning_starts", "critic_warmup", "eval_every", "keep_checkpoints", "demo_weight",
-                     "ent_coef", "target_kl", "updates_per_step", "demo_horizon_ratio"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+                     "ent_coef", "target_kl", "updates_per_step", "demo_horizon_ratio", "demo_horizon_min"):
+            if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
+                raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {getattr(self, name)}")
         for name in ("gamma", "gae_lambda", "demo_decay", "tau", "reverse_threshold"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ValueError(f"--{name.replace('_', '-')} must be in (0, 1], got {getattr(self, name)}")

@@ -45,7 +45,9 @@ class ReverseCurriculum:
         return {"pointers": self.pointers.tolist(), "recent": [list(r) for r in self.recent]}
 
     def load_state_dict(self, d: dict) -> None:
-        if len(d["pointers"]) != len(self.lengths):
-            raise ValueError(f"the saved curriculum has {len(d['pointers'])} demos, the demos {len(self.lengths)}")
-        self.pointers = np.asarray(d["pointers"], np.int64)
+        p = np.asarray(d["pointers"], np.int64)
+        if len(p) != len(self.lengths) or not ((0 <= p) & (p < self.lengths)).all():
+            raise ValueError(f"the saved curriculum's starts ({len(p)} demos) do not fit the run's {len(self.lengths)} "
+                             "replayed demos")
+        self.pointers = p
         self.recent = [deque(r, maxlen=self.window) for r in d["recent"]]

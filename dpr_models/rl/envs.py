@@ -52,8 +52,8 @@ class DemoStarts:
     first: np.ndarray   # (J,) int64: index of each demo's first transition (demos are contiguous, in order)
     share: float        # in (0, 1]
     reverse: bool = False
-    horizon_ratio: float = 0.0  # > 0: a demo-started episode is cut (truncated) after max(10, ratio x the steps
-                                # its demo took from there), as RFCL's dynamic time limits; 0: the task's horizon
+    horizon_ratio: float = 0.0  # > 0: a demo-started episode is cut (truncated) after max(horizon_min, ratio x the
+    horizon_min: int = 0        # steps its demo took from there), as RFCL's dynamic time limits; 0: the task's horizon
 
     @property
     def lengths(self) -> np.ndarray:
@@ -79,6 +79,15 @@ def _demo_start_wrapper():
 
         def __init__(self, env, starts: DemoStarts):
             super().__init__(env)
+            u = env.unwrapped
+            task = u.spec.id if u.spec is not None else type(u).__name__
+            if getattr(u, "reconfiguration_freq", 0):  # e.g. PickSingleYCB: another object at every reset
+                raise DataError(f"--demo-resets: {task} rebuilds its scene at every reset (reconfiguration_freq "
+                                f"{u.reconfiguration_freq}), so a demo's state does not fit another episode's objects")
+            width = int(u.get_state().shape[-1])
+            if starts.states.shape[1] != width:
+                raise DataError(f"--demo-resets: the demos' simulator states are {starts.states.shape[1]}-D, {task}'s "
+                                f"{width}-D (replayed with another robot or task?)")
             self.starts, self.rng = starts, np.random.default_rng(0)
             self.pointers = starts.lengths - 1 if starts.reverse else None
             self.limit = self.t = 0
@@ -106,7 +115,8 @@ def _demo_start_wrapper():
                 obs = self.starts.obs[i].copy()
                 info.update(demo=j, demo_step=step)
                 if self.starts.horizon_ratio > 0:
-                    self.limit = max(10, int(np.ceil(self.starts.horizon_ratio * (self.starts.lengths[j] - step))))
+                    left = self.starts.lengths[j] - step
+                    self.limit = max(self.starts.horizon_min, int(np.ceil(self.starts.horizon_ratio * left)))
             return obs, info
 
     return DemoStartWrapper
@@ -128,7 +138,13 @@ class _CpuFactory:
             loaders.adopt_environment(self.environ)  # that one leaves the process as it was
             torch.set_num_threads(1)
         env = CPUGymWrapper(make_state_env(*self.args))
-        return env if self.starts is None else _demo_start_wrapper()(env, self.starts)
+        if self.starts is None:
+            return env
+        try:
+            return _demo_start_wrapper()(env, self.starts)
+        except DataError:
+            env.close()
+            raise
 
 
 @dataclass

@@ -143,9 +143,24 @@ def _load(path: Path, hint: str = "") -> dict[str, torch.Tensor]:
         raise ValueError(f"{path}: unreadable ({e}){hint}") from None
 
 
+# What a run made before an option existed did, as that option's value: such a run resumes only with it.
+LEGACY = {"demo_resets": 0.0, "demo_reset_mode": "uniform", "demo_horizon_ratio": 0.0, "demo_horizon_min": 0}
+DEMO_RESET_OPTIONS = ("demo_reset_mode", "demo_horizon_ratio", "demo_horizon_min", "reverse_step", "reverse_threshold",
+                      "reverse_window")
+
+
+def _comparable(cfg: dict) -> dict:
+    cfg = {**LEGACY, **cfg}
+    if not cfg["demo_resets"]:  # without demo resets their other options change nothing
+        cfg = {k: v for k, v in cfg.items() if k not in DEMO_RESET_OPTIONS}
+    elif not cfg["demo_horizon_ratio"]:  # nor the shortest time limit without time limits
+        cfg.pop("demo_horizon_min")
+    return cfg
+
+
 def _check_resume(saved: dict, now: dict, where: Path) -> None:
     """Options that must match on --resume (the run folder itself may have moved: `out` is not compared)."""
-    changed = resume_mismatch(saved, now, RESUMABLE, paths=("demos",))
+    changed = resume_mismatch(_comparable(saved), _comparable(now), RESUMABLE, paths=("demos",))
     if changed:
         raise ValueError(f"{where}: --resume with changed options ({'; '.join(changed)}); rerun with the run's options "
                          "or choose another --out")
@@ -211,12 +226,13 @@ def train(cfg: RLConfig) -> dict:
     starts = None
     if cfg.demo_resets > 0:
         if demos.states is None:
-            raise ValueError(f"{demo_file}: holds no simulator states (replayed before --demo-resets existed); delete it "
-                             "to replay the demos again")
+            raise ValueError(f"{demo_file}: holds no simulator states (replayed before --demo-resets existed); start a "
+                             "new run with --demo-resets (it replays the demos' shards)")
         ends = torch.nonzero(demos.terminated).flatten().numpy()  # each replayed demo's last transition, in order
         first = np.concatenate([[0], ends[:-1] + 1]).astype(np.int64)
         starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), first, cfg.demo_resets,
-                            reverse=cfg.demo_reset_mode == "reverse", horizon_ratio=cfg.demo_horizon_ratio)
+                            reverse=cfg.demo_reset_mode == "reverse", horizon_ratio=cfg.demo_horizon_ratio,
+                            horizon_min=cfg.demo_horizon_min)
     curriculum = None
     if starts is not None and starts.reverse:
         curriculum = ReverseCurriculum(starts.lengths, cfg.reverse_step, cfg.reverse_threshold, cfg.reverse_window)
@@ -251,7 +267,10 @@ def train(cfg: RLConfig) -> dict:
                     else:
                         replay.add(**_load(f, "; delete it and the checkpoints after it, or start a new run"))
             if curriculum is not None and "curriculum" in state:
-                curriculum.load_state_dict(state["curriculum"])
+                try:
+                    curriculum.load_state_dict(state["curriculum"])
+                except (KeyError, TypeError, ValueError) as e:
+                    raise ValueError(f"{last / 'state.json'}: {e}") from None
             best = state.get("best")
             if best is not None:  # a kill between `last` and `best` moving: both as the state says
                 link(ckpts, "best", best["checkpoint"])
@@ -397,14 +416,14 @@ def train(cfg: RLConfig) -> dict:
                 running_ret.add_(st.reward.cpu().double())
                 done = (st.terminated | st.truncated).cpu()
                 for i in torch.nonzero(done).flatten().tolist():
-                    ep_returns.append(float(running_ret[i]))
+                    ret, ok = float(running_ret[i]), bool(st.success[i])
                     running_ret[i] = 0.0
-                    ok = bool(st.success[i])
                     if st.origin is not None and st.origin[i, 0] >= 0:  # begun from a demo state
                         demo_success.append(ok)
                         if curriculum is not None:
                             curriculum.record(int(st.origin[i, 0]), int(st.origin[i, 1]), ok)
-                    else:
+                    else:  # return and success: of the task's own starts, comparable across runs
+                        ep_returns.append(ret)
                         ep_success.append(ok)
 
             try:
@@ -417,7 +436,7 @@ def train(cfg: RLConfig) -> dict:
                 state["curriculum"] = curriculum.state_dict()
             steps = per_env * envs.num_envs
             state["iteration"], state["env_steps"] = k, state["env_steps"] + steps
-            state["episodes"] = state.get("episodes", 0) + len(ep_returns)
+            state["episodes"] = state.get("episodes", 0) + len(ep_returns) + len(demo_success)
             state["seconds"] = time.perf_counter() - t_base
             row = {"iteration": k, "env_steps": state["env_steps"], "seconds": round(state["seconds"], 2),
                    "episodes": len(ep_returns), "demo_weight": w,

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -148,6 +149,7 @@ def test_bad_input_is_one_line_and_creates_nothing(ms3_demos, tmp_path, capsys, 
     (["--demo-resets", "0.5", "--algo", "ppo"], "--algo ppo learns from scratch"),
     (["--demo-resets", "0.5", "--sim-backend", "physx_cuda"], "not yet written for batched GPU envs"),
     (["--demo-reset-mode", "reverse"], "needs --demo-resets > 0"),
+    (["--demo-horizon-ratio", "inf"], "--demo-horizon-ratio must be a finite number >= 0"),
 ])
 def test_bad_options_are_refused_while_parsing(ms3_demos, tmp_path, capsys, extra, message):
     with pytest.raises(SystemExit) as e:  # tyro's one boxed message, exit 2
@@ -254,10 +256,10 @@ def test_demo_resets_put_the_scene_in_a_demo_state(dapg_run):
         again, _ = env.reset(seed=11)
         np.testing.assert_array_equal(again, obs)
         assert not (demos.obs.numpy() == plain.reset(seed=11)[0]).all(1).any()  # the task's own initial state
-        env.starts = DemoStarts(starts.states, starts.obs, starts.first, 1.0, horizon_ratio=1.0)
+        env.starts = DemoStarts(starts.states, starts.obs, starts.first, 1.0, horizon_ratio=1.0, horizon_min=10)
         env.reset(seed=11)  # the same start, cut after max(10, the steps its demo took from there)
         j = int(np.searchsorted(starts.first, i, side="right") - 1)
-        limit = max(10, int(starts.lengths[j] - (i - starts.first[j])))
+        limit = max(10, int(starts.lengths[j] - (i - starts.first[j])))  # horizon_min=10
         for t in range(1, 200):
             _, _, term, trunc, _ = env.step(np.zeros(env.action_space.shape, np.float32))
             if term or trunc:
@@ -268,6 +270,10 @@ def test_demo_resets_put_the_scene_in_a_demo_state(dapg_run):
     finally:
         env.close()
         plain.close()
+    from dpr_data.loaders import DataError
+
+    with pytest.raises(DataError, match="the demos' simulator states are 69-D, PickCube-v1's 70-D"):
+        _CpuFactory("PickCube-v1", mode, 200, ROBOT, DemoStarts(starts.states[:, 1:], starts.obs, starts.first, 1.0))()
 
 
 def test_demo_resets_reach_the_env_processes_and_their_autoresets(dapg_run):
@@ -309,6 +315,23 @@ def test_demo_resets_reach_the_env_processes_and_their_autoresets(dapg_run):
             envs.close()
 
 
+def test_runs_made_before_an_option_existed_resume_only_with_what_they_did():
+    from dpr_models.rl.config import RLConfig
+    from dpr_models.rl.train import _check_resume
+
+    def now(**kw):
+        return RLConfig(task="StackCube-v1", demos=Path("d"), out=Path("o"), **kw).to_json()
+
+    before_resets = {k: v for k, v in now().items() if not k.startswith(("demo_reset", "demo_horizon", "reverse_"))}
+    _check_resume(before_resets, now(), Path("o"))  # the demo-reset options' defaults change nothing without them
+    with pytest.raises(ValueError, match="--demo-resets 0.5 "):
+        _check_resume(before_resets, now(demo_resets=0.5), Path("o"))
+    before_limits = {k: v for k, v in now(demo_resets=0.5).items() if not k.startswith("demo_horizon")}
+    with pytest.raises(ValueError, match="--demo-horizon-ratio 3.0 "):  # it ran to the task's horizon
+        _check_resume(before_limits, now(demo_resets=0.5), Path("o"))
+    _check_resume(before_limits, now(demo_resets=0.5, demo_horizon_ratio=0.0), Path("o"))
+
+
 def test_reverse_curriculum_moves_a_mastered_start_back_and_resumes():
     from dpr_models.rl.curriculum import ReverseCurriculum
 
@@ -336,11 +359,16 @@ def test_a_reverse_curriculum_run_reports_demo_started_episodes_and_keeps_its_st
     args = ["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out), "--workers", "2",
             "--demo-resets", "0.5", "--demo-reset-mode", "reverse", "--eval-every", "0", *TINY]
     assert main([*args, "--total-env-steps", "100"]) == 0
+    state = (out / "checkpoints" / "last").resolve() / "state.json"
+    st = json.loads(state.read_text())
+    assert len(st["curriculum"]["recent"]) == len(st["curriculum"]["pointers"])
+    st["curriculum"]["pointers"] = [0] * len(st["curriculum"]["pointers"])  # as if every start had moved to the first
+    state.write_text(json.dumps(st))
     assert main([*args, "--total-env-steps", "200", "--resume"]) == 0
     r = rows(out)
     assert [int(x["iteration"]) for x in r] == [0, 1, 2]
-    for x in r[1:]:
-        assert int(x["demo_episodes"]) >= 1 and 0.0 <= float(x["curriculum_remaining"]) <= 1.0
+    assert int(r[1]["demo_episodes"]) >= 1 and float(r[1]["curriculum_remaining"]) > 0.9  # starts at the demos' ends
+    assert float(r[2]["curriculum_remaining"]) == 0.0  # the resumed run went on from the saved curriculum
     st = json.loads((out / "checkpoints" / "last" / "state.json").read_text())
     from dpr_models.rl.demos import DemoTransitions
 
