@@ -31,9 +31,11 @@ def test_pickcube_is_shipped():
 
 @pytest.mark.parametrize("expert", SHIPPED, ids=lambda p: p.name)
 def test_shipped_config_is_the_readme_command(expert):
-    saved = json.loads((expert / "config.json").read_text())
+    from dpr_models.rl.train import _comparable  # options newer than the expert: what it did (no demo resets)
+
+    saved = _comparable(json.loads((expert / "config.json").read_text()))
     cfg = tyro.cli(RLConfig, args=readme_command(expert.name))
-    for key, value in cfg.to_json().items():
+    for key, value in _comparable(cfg.to_json()).items():
         if key in ("demos", "out", "progress", "resume"):
             continue
         if key == "control_mode" and value == "":
