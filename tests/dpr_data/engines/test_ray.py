@@ -98,29 +98,11 @@ def test_build_scannet_on_ray_is_byte_identical_even_with_a_worker_killed_mid_ch
     assert a.keys() == b.keys() and a == b
 
 
-def test_collect_demos_on_ray_writes_the_local_samples(pickcube, tmp_path):
-    """One trajectory on Ray (2 workers: attempts run ahead and the first success in attempt order is kept) is
-    the local collection's first trajectory, member for member: a rendered trajectory costs ~30 s here, so the
-    Ray run does not repeat all three of the local one."""
-    import pyarrow.parquet as pq
-
-    from dpr_data.shards.verify import verify
-    from tests.dpr_data.maniskill.test_collect import task_samples
-
+def test_collect_demos_on_ray_is_byte_identical(pickcube, tmp_path):
     ref, _ = pickcube
-    collect_demos(CollectDemosConfig(task="PickCube-v1", out=tmp_path, num_trajectories=1, workers=2, engine="ray",
+    collect_demos(CollectDemosConfig(task="PickCube-v1", out=tmp_path, num_trajectories=3, workers=2, engine="ray",
                                      progress=False))
-    got, want = task_samples(tmp_path / "PickCube-v1"), task_samples(ref)
-    assert got and set(got) == {k for k in want if k.startswith("000000/")}
-    for key, sample in got.items():
-        assert {m: v for m, v in sample.items() if not m.startswith("__")} == \
-            {m: v for m, v in want[key].items() if not m.startswith("__")}, key
-    index = [{k: v for k, v in r.items() if k not in ("split", "shards")}
-             for r in pq.read_table(tmp_path / "PickCube-v1" / "index.parquet").to_pylist()]
-    ref_index = [{k: v for k, v in r.items() if k not in ("split", "shards")}
-                 for r in pq.read_table(ref / "index.parquet").to_pylist()]
-    assert index == ref_index[:1]
-    assert verify(tmp_path / "PickCube-v1").ok
+    assert tree_bytes(tmp_path / "PickCube-v1") == tree_bytes(ref)
 
 
 def test_convert_demos_on_ray_is_byte_identical(ms3_demos, ms3_plan_demos, tmp_path):
