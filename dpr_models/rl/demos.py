@@ -39,6 +39,12 @@ class DemoTransitions:
     def __len__(self) -> int:
         return len(self.actions)
 
+    def first_steps(self) -> np.ndarray:
+        """(J,) int64: index of each replayed demo's first transition (they are contiguous, each ending at its
+        success)."""
+        ends = torch.nonzero(self.terminated).flatten().numpy()
+        return np.concatenate([[0], ends[:-1] + 1]).astype(np.int64)
+
     def save(self, path: Path) -> None:
         tmp = path.with_name(f".{path.name}.tmp")
         t = {k: getattr(self, k).contiguous() for k in ("obs", "actions", "rewards", "next_obs", "terminated", "states")

@@ -44,8 +44,8 @@ class DemoStarts:
     """Demo resets (Nair et al. 2018): a training episode starts with probability `share` from a demo
     transition's simulator state instead of the task's own initial state, and sees the observation the replay
     recorded there (a contact-based flag such as PickCube's is_grasped is only recomputed by the next physics
-    step). Which transition: uniform over all of them, or (`pointers` given: the reverse curriculum) the current
-    start of a uniformly drawn demo, set by the training process (dpr_models.rl.curriculum)."""
+    step). Which transition: uniform over all of them, or (`reverse`: the reverse curriculum) the current start
+    of a uniformly drawn demo, set by the training process (dpr_models.rl.curriculum)."""
 
     states: np.ndarray  # (K, S) float32: env.get_state() before each demo action
     obs: np.ndarray     # (K, D) float32: the state observation at the same moment

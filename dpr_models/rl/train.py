@@ -24,7 +24,6 @@ import shutil
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
@@ -228,9 +227,7 @@ def train(cfg: RLConfig) -> dict:
         if demos.states is None:
             raise ValueError(f"{demo_file}: holds no simulator states (replayed before --demo-resets existed); start a "
                              "new run with --demo-resets (it replays the demos' shards)")
-        ends = torch.nonzero(demos.terminated).flatten().numpy()  # each replayed demo's last transition, in order
-        first = np.concatenate([[0], ends[:-1] + 1]).astype(np.int64)
-        starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), first, cfg.demo_resets,
+        starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), demos.first_steps(), cfg.demo_resets,
                             reverse=cfg.demo_reset_mode == "reverse", horizon_ratio=cfg.demo_horizon_ratio,
                             horizon_min=cfg.demo_horizon_min)
     curriculum = None

@@ -241,7 +241,7 @@ def test_demo_resets_put_the_scene_in_a_demo_state(dapg_run):
     demos = DemoTransitions.load(dapg_run / "demos.safetensors")
     assert demos.states is not None and demos.states.shape[0] == len(demos) and torch.isfinite(demos.states).all()
     mode = demo_info(dapg_run / "dataset", "train").control_mode
-    starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), first_steps(demos), 1.0)
+    starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), demos.first_steps(), 1.0)
     env, plain = (_CpuFactory("PickCube-v1", mode, 200, ROBOT, s)() for s in (starts, None))
     try:
         obs, _ = env.reset(seed=11)
@@ -285,7 +285,7 @@ def test_demo_resets_reach_the_env_processes_and_their_autoresets(dapg_run):
 
     demos = DemoTransitions.load(dapg_run / "demos.safetensors")
     mode = demo_info(dapg_run / "dataset", "train").control_mode
-    first = first_steps(demos)
+    first = demos.first_steps()
     known = demos.obs.numpy()
     for reverse in (False, True):
         starts = DemoStarts(demos.states.numpy(), known, first, 1.0, reverse=reverse)
@@ -373,12 +373,7 @@ def test_a_reverse_curriculum_run_reports_demo_started_episodes_and_keeps_its_st
     from dpr_models.rl.demos import DemoTransitions
 
     demos = DemoTransitions.load(out / "demos.safetensors")
-    lengths = np.diff(np.append(first_steps(demos), len(demos)))
+    lengths = np.diff(np.append(demos.first_steps(), len(demos)))
     assert len(st["curriculum"]["pointers"]) == len(lengths)
     assert all(0 <= p <= n - 1 for p, n in zip(st["curriculum"]["pointers"], lengths))
 
-
-def first_steps(demos) -> np.ndarray:
-    """Index of each replayed demo's first transition."""
-    ends = torch.nonzero(demos.terminated).flatten().numpy()
-    return np.concatenate([[0], ends[:-1] + 1]).astype(np.int64)
