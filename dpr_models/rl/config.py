@@ -69,6 +69,11 @@ class RLConfig:
     """Which demo state a demo-started episode begins from: uniform (any step of any demo), or reverse (RFCL's
     reverse curriculum: each demo's start begins at its last step and moves --reverse-step steps back once
     episodes started there succeed in --reverse-threshold of the last --reverse-window)."""
+    demo_reset_trajectories: int = 0
+    """Demo resets start only from the first K of the train demos (in the dataset's order), while warm start and
+    the demo term use all of them: RFCL learns from a handful of demos, so each demo's start gets many episodes
+    and its curriculum moves quickly (reverse: 80 demos of about 100 steps took 4+ iterations per 5-step move on
+    StackCube). 0: all."""
     demo_horizon_ratio: float = 3.0
     """A demo-started episode is cut after max(--demo-horizon-min, this x the steps its demo took from that state)
     rather than the task's horizon (RFCL's dynamic time limits: an episode one step from success does not run 200
@@ -146,7 +151,8 @@ class RLConfig:
             raise ValueError(f"--minibatch-size and --batch-size must be >= 2 (advantages are standardised per "
                              f"minibatch), got {self.minibatch_size} and {self.batch_size}")
         for name in ("bc_epochs", "learning_starts", "critic_warmup", "eval_every", "keep_checkpoints", "demo_weight",
-                     "ent_coef", "target_kl", "updates_per_step", "demo_horizon_ratio", "demo_horizon_min"):
+                     "ent_coef", "target_kl", "updates_per_step", "demo_horizon_ratio", "demo_horizon_min",
+                     "demo_reset_trajectories"):
             if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
                 raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {getattr(self, name)}")
         for name in ("gamma", "gae_lambda", "demo_decay", "tau", "reverse_threshold"):
@@ -161,6 +167,8 @@ class RLConfig:
                              "(use dapg or rlpd)")
         if self.demo_reset_mode == "reverse" and self.demo_resets == 0:
             raise ValueError("--demo-reset-mode reverse needs --demo-resets > 0 (the share of episodes it starts)")
+        if self.demo_reset_trajectories and self.demo_resets == 0:
+            raise ValueError("--demo-reset-trajectories needs --demo-resets > 0 (the share of episodes it starts)")
         if self.demo_resets > 0 and self.sim_backend == "physx_cuda":
             raise ValueError("--demo-resets runs on physx_cpu envs for now (not yet written for batched GPU envs)")
         if self.sim_backend == "physx_cpu" and self.num_envs != 1:

@@ -143,9 +143,10 @@ def _load(path: Path, hint: str = "") -> dict[str, torch.Tensor]:
 
 
 # What a run made before an option existed did, as that option's value: such a run resumes only with it.
-LEGACY = {"demo_resets": 0.0, "demo_reset_mode": "uniform", "demo_horizon_ratio": 0.0, "demo_horizon_min": 0}
+LEGACY = {"demo_resets": 0.0, "demo_reset_mode": "uniform", "demo_horizon_ratio": 0.0, "demo_horizon_min": 0,
+          "demo_reset_trajectories": 0}
 DEMO_RESET_OPTIONS = ("demo_reset_mode", "demo_horizon_ratio", "demo_horizon_min", "reverse_step", "reverse_threshold",
-                      "reverse_window")
+                      "reverse_window", "demo_reset_trajectories")
 
 
 def _comparable(cfg: dict) -> dict:
@@ -212,6 +213,9 @@ def train(cfg: RLConfig) -> dict:
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     out.mkdir(parents=True, exist_ok=True)
+    if state is None:  # the options first (completed once the envs are up): a start that fails in the replay resumes
+        (out / "config.json").write_text(json.dumps({**cfg.to_json(), "control_mode": control_mode, "kind": KIND},
+                                                    indent=1, sort_keys=True))
     keep_dataset_metadata(Path(cfg.demos), out / "dataset")
     demo_file = out / "demos.safetensors"
     if demo_file.exists():
@@ -227,7 +231,13 @@ def train(cfg: RLConfig) -> dict:
         if demos.states is None:
             raise ValueError(f"{demo_file}: holds no simulator states (replayed before --demo-resets existed); start a "
                              "new run with --demo-resets (it replays the demos' shards)")
-        starts = DemoStarts(demos.states.numpy(), demos.obs.numpy(), demos.first_steps(), cfg.demo_resets,
+        states, obs, first = demos.states.numpy(), demos.obs.numpy(), demos.first_steps()
+        k = cfg.demo_reset_trajectories
+        if k > len(first):
+            raise ValueError(f"--demo-reset-trajectories {k}: {cfg.demos} holds {len(first)} train trajectories")
+        if 0 < k < len(first):  # the first k demos (contiguous, in order)
+            states, obs, first = states[:first[k]], obs[:first[k]], first[:k]
+        starts = DemoStarts(states, obs, first, cfg.demo_resets,
                             reverse=cfg.demo_reset_mode == "reverse", horizon_ratio=cfg.demo_horizon_ratio,
                             horizon_min=cfg.demo_horizon_min)
     curriculum = None

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -354,10 +355,17 @@ def test_reverse_curriculum_moves_a_mastered_start_back_and_resumes():
     assert not again.advance() and again.pointers[1] == 0
 
 
-def test_a_reverse_curriculum_run_reports_demo_started_episodes_and_keeps_its_state(ms3_demos, tmp_path):
+def test_a_reverse_curriculum_run_reports_demo_started_episodes_and_keeps_its_state(ms3_demos, tmp_path, capsys):
     out = tmp_path / "rc"
     args = ["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out), "--workers", "2",
             "--demo-resets", "0.5", "--demo-reset-mode", "reverse", "--eval-every", "0", *TINY]
+    bad = [*args, "--total-env-steps", "100", "--demo-reset-trajectories", "99"]
+    assert main(bad) == 1
+    assert "--demo-reset-trajectories 99: " in capsys.readouterr().err
+    assert main([*bad, "--resume"]) == 1  # a start that failed after its replay resumes in place (and fails alike)
+    assert "--demo-reset-trajectories 99: " in capsys.readouterr().err
+    shutil.rmtree(out)
+    args = [*args, "--demo-reset-trajectories", "2"]  # the curriculum over the first two train demos only
     assert main([*args, "--total-env-steps", "100"]) == 0
     state = (out / "checkpoints" / "last").resolve() / "state.json"
     st = json.loads(state.read_text())
@@ -373,7 +381,7 @@ def test_a_reverse_curriculum_run_reports_demo_started_episodes_and_keeps_its_st
     from dpr_models.rl.demos import DemoTransitions
 
     demos = DemoTransitions.load(out / "demos.safetensors")
-    lengths = np.diff(np.append(demos.first_steps(), len(demos)))
-    assert len(st["curriculum"]["pointers"]) == len(lengths)
+    lengths = np.diff(np.append(demos.first_steps(), len(demos)))[:2]
+    assert demos.trajectories > 2 and len(st["curriculum"]["pointers"]) == len(lengths)
     assert all(0 <= p <= n - 1 for p, n in zip(st["curriculum"]["pointers"], lengths))
 
