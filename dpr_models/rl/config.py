@@ -60,6 +60,10 @@ class RLConfig:
     policy; rlpd: the squared error of its action to the demos')."""
     demo_decay: float = 0.95
     """lambda1: the demo term is weighted lambda0 * lambda1^k at iteration k."""
+    demo_until: Literal["success", "end"] = "success"
+    """How much of each demo the runs learn from: up to its first success, or to its end (the expert's steps after
+    it too: ManiSkill's StackCube planner opens the gripper over 6 steps, and its first already succeeds, so up to
+    success each demo shows the release once)."""
     demo_resets: float = 0.0
     """Share of training episodes that start from a demo state (a step of a replayed demo, as --demo-reset-mode
     says: its simulator state and observation) instead of the task's initial distribution: demo resets, as in Nair et al.

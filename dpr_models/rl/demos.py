@@ -35,20 +35,23 @@ class DemoTransitions:
     replayed: int            # replayed in all
     states: torch.Tensor | None = None  # (M, S) the simulator's state before each action (env.get_state(); None in
                                         # a cache replayed before demo resets existed)
+    first: torch.Tensor | None = None   # (J,) int64: each demo's first transition (None in a cache replayed before
+                                        # --demo-until existed: each demo then ends at its only success)
 
     def __len__(self) -> int:
         return len(self.actions)
 
     def first_steps(self) -> np.ndarray:
-        """(J,) int64: index of each replayed demo's first transition (they are contiguous, each ending at its
-        success)."""
+        """(J,) int64: index of each replayed demo's first transition (they are contiguous, in order)."""
+        if self.first is not None:
+            return self.first.numpy().astype(np.int64)
         ends = torch.nonzero(self.terminated).flatten().numpy()
         return np.concatenate([[0], ends[:-1] + 1]).astype(np.int64)
 
     def save(self, path: Path) -> None:
         tmp = path.with_name(f".{path.name}.tmp")
-        t = {k: getattr(self, k).contiguous() for k in ("obs", "actions", "rewards", "next_obs", "terminated", "states")
-             if getattr(self, k) is not None}
+        t = {k: getattr(self, k).contiguous() for k in ("obs", "actions", "rewards", "next_obs", "terminated", "states",
+                                                        "first") if getattr(self, k) is not None}
         save_file(t, str(tmp), metadata={"trajectories": str(self.trajectories), "replayed": str(self.replayed)})
         tmp.replace(path)
 
@@ -74,8 +77,12 @@ def check_demos(demos: Path, task: str, control_mode: str) -> str:
     return d.control_mode
 
 
-def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = True) -> DemoTransitions:
-    """Replay the train split's trajectories; every array in float32 and finite, or a DataError naming the step."""
+def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = True,
+                 until: str = "success") -> DemoTransitions:
+    """Replay the train split's trajectories; every array in float32 and finite, or a DataError naming the step.
+    Each is kept up to its first success (`until` "success") or whole ("end": the expert's steps after that
+    too, such as the rest of ManiSkill's StackCube planner opening the gripper; `terminated` marks every step
+    that ends in a success). A trajectory that never succeeds is left out."""
     d = demo_trajectories(demos, "train")
     trajs = [t for t in d.trajectories if t.seed is not None]
     if not trajs:
@@ -83,7 +90,7 @@ def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = Tru
     longest = max(len(t.actions) for t in trajs)
     env = make_state_env(task, control_mode, longest + 1, d.robot)
     cols: dict[str, list] = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminated", "states")}
-    ok = 0
+    ok, first = 0, []
     try:
         for t in tqdm(trajs, desc=f"replay {task} demos", unit="traj", disable=not progress, dynamic_ncols=True):
             if not np.isfinite(t.actions).all():
@@ -102,11 +109,12 @@ def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = Tru
                              ("next_obs", nxt), ("terminated", s)):
                     rows[k].append(v)
                 obs = nxt
-                if s:
-                    succeeded = True
+                succeeded |= s
+                if s and until == "success":
                     break
             if succeeded:
                 ok += 1
+                first.append(len(cols["obs"]))
                 for k in cols:
                     cols[k] += rows[k]
     finally:
@@ -122,7 +130,7 @@ def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = Tru
         rewards=torch.tensor(cols["rewards"], dtype=torch.float32),
         next_obs=torch.from_numpy(np.stack(cols["next_obs"]).astype(np.float32)),
         terminated=torch.tensor(cols["terminated"], dtype=torch.bool), trajectories=ok, replayed=len(trajs),
-        states=torch.from_numpy(np.stack(cols["states"]).astype(np.float32)))
+        states=torch.from_numpy(np.stack(cols["states"]).astype(np.float32)), first=torch.tensor(first, dtype=torch.int64))
     for k in ("obs", "next_obs", "states"):
         bad = ~torch.isfinite(getattr(out, k)).all(1)
         if bad.any():

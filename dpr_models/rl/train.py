@@ -144,7 +144,7 @@ def _load(path: Path, hint: str = "") -> dict[str, torch.Tensor]:
 
 # What a run made before an option existed did, as that option's value: such a run resumes only with it.
 LEGACY = {"demo_resets": 0.0, "demo_reset_mode": "uniform", "demo_horizon_ratio": 0.0, "demo_horizon_min": 0,
-          "demo_reset_trajectories": 0}
+          "demo_reset_trajectories": 0, "demo_until": "success"}
 DEMO_RESET_OPTIONS = ("demo_reset_mode", "demo_horizon_ratio", "demo_horizon_min", "reverse_step", "reverse_threshold",
                       "reverse_window", "demo_reset_trajectories")
 
@@ -224,7 +224,7 @@ def train(cfg: RLConfig) -> dict:
         except (OSError, SafetensorError, KeyError, ValueError) as e:
             raise ValueError(f"{demo_file}: unreadable ({e}); delete it to replay the demos again") from None
     else:
-        demos = replay_demos(Path(cfg.demos), cfg.task, control_mode, cfg.progress)
+        demos = replay_demos(Path(cfg.demos), cfg.task, control_mode, cfg.progress, cfg.demo_until)
         demos.save(demo_file)
     starts = None
     if cfg.demo_resets > 0:

@@ -39,6 +39,27 @@ def test_replayed_demos_are_real_states_of_successful_trajectories(dapg_run, ms3
     assert float(demos.obs.std(0).max()) > 0.01  # the arm and the cube move
 
 
+def test_demos_replayed_to_their_end_keep_the_experts_steps_after_success(dapg_run, ms3_demos, tmp_path):
+    from dpr_data.loaders import demo_trajectories
+    from dpr_models.rl.demos import DemoTransitions, replay_demos
+
+    cut = DemoTransitions.load(dapg_run / "demos.safetensors")  # the default: each demo up to its first success
+    whole = replay_demos(ms3_demos, "PickCube-v1", "pd_ee_delta_pose", progress=False, until="end")
+    whole.save(tmp_path / "d.safetensors")
+    whole = DemoTransitions.load(tmp_path / "d.safetensors")
+    train = demo_trajectories(ms3_demos, "train")
+    assert whole.trajectories == cut.trajectories == len(train.trajectories)
+    assert len(whole) == train.steps > len(cut)  # every recorded step, the planner's ones after success too
+    a, b = whole.first_steps(), cut.first_steps()
+    ends_a, ends_b = np.append(a[1:], len(whole)), np.append(b[1:], len(cut))
+    for j, t in enumerate(train.trajectories):
+        assert ends_a[j] - a[j] == len(t.actions)
+        n = ends_b[j] - b[j]  # the cut replay is the start of the whole one, to the step of its first success
+        torch.testing.assert_close(whole.obs[a[j]:a[j] + n], cut.obs[b[j]:ends_b[j]])
+        assert whole.terminated[a[j] + n - 1] and not whole.terminated[a[j]:a[j] + n - 1].any()
+        assert whole.terminated[ends_a[j] - 1]  # still a success at the demo's end
+
+
 def test_warm_start_then_iterations_with_a_decaying_demo_term(dapg_run):
     r = rows(dapg_run)
     assert [int(x["iteration"]) for x in r] == [0, 1, 2]
