@@ -352,6 +352,10 @@ def test_runs_made_before_an_option_existed_resume_only_with_what_they_did():
     with pytest.raises(ValueError, match="--demo-horizon-ratio 3.0 "):  # it ran to the task's horizon
         _check_resume(before_limits, now(demo_resets=0.5), Path("o"))
     _check_resume(before_limits, now(demo_resets=0.5, demo_horizon_ratio=0.0), Path("o"))
+    before_until = {k: v for k, v in now().items() if k != "demo_until"}  # its demos were cut at their success
+    _check_resume(before_until, now(), Path("o"))
+    with pytest.raises(ValueError, match="--demo-until end "):
+        _check_resume(before_until, now(demo_until="end"), Path("o"))
 
 
 def test_reverse_curriculum_moves_a_mastered_start_back_and_resumes():
