@@ -7,8 +7,8 @@ fails at the task's end (StackCube: never letting cube A go) from one that fails
 
 RUN is a `dpr-train dapg` run folder (its demos.safetensors, replayed with --demo-resets' states). The demos are
 its first --demos train demos; an episode succeeds if the task reports success within --steps steps.
---replay acts with the demo's own recorded actions instead, a control: every start then succeeds after exactly
-its K steps (the demos replay deterministically from their states).
+--replay acts with the demo's own recorded actions instead, a control: every start then succeeds after its K
+steps (or a step or two early: a state set mid-episode is not bit-exact, contacts settle anew).
 """
 
 from __future__ import annotations
@@ -36,9 +36,11 @@ def probe(run: Path, checkpoint: str, offsets: list[int], demos: int, steps: int
         raise ValueError(f"{ckpt}: no such checkpoint")
     policy, cfg = load_state_policy(ckpt.resolve())
     cache = run / "demos.safetensors"
+    from safetensors import SafetensorError
+
     try:
         d = DemoTransitions.load(cache)
-    except (OSError, KeyError, ValueError) as e:
+    except (OSError, KeyError, ValueError, SafetensorError) as e:
         raise ValueError(f"{cache}: unreadable ({type(e).__name__}: {e})") from None
     if d.states is None:
         raise ValueError(f"{cache}: holds no simulator states (replayed before --demo-resets existed)")

@@ -37,6 +37,7 @@ class DemoTransitions:
                                         # a cache replayed before demo resets existed)
     first: torch.Tensor | None = None   # (J,) int64: each demo's first transition (None in a cache replayed before
                                         # --demo-until existed: each demo then ends at its only success)
+    until: str = "success"              # replayed to each demo's first success, or to its last (end)
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -48,21 +49,43 @@ class DemoTransitions:
         ends = torch.nonzero(self.terminated).flatten().numpy()
         return np.concatenate([[0], ends[:-1] + 1]).astype(np.int64)
 
+    def start_steps(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Where demo resets may start, from the first k demos: each demo's transitions up to the one whose step
+        first succeeds (a demo kept to its end goes on from a success: no start there). (indices into the
+        transitions, each demo's first position among them)."""
+        first = self.first_steps()[:k]
+        ends = np.append(self.first_steps()[1:], len(self))[:k]
+        term = self.terminated.numpy()
+        cut = [f + int(np.flatnonzero(term[f:e])[0]) + 1 for f, e in zip(first, ends)]
+        idx = np.concatenate([np.arange(f, c) for f, c in zip(first, cut)]).astype(np.int64)
+        return idx, np.concatenate([[0], np.cumsum(np.subtract(cut, first))[:-1]]).astype(np.int64)
+
     def save(self, path: Path) -> None:
         tmp = path.with_name(f".{path.name}.tmp")
         t = {k: getattr(self, k).contiguous() for k in ("obs", "actions", "rewards", "next_obs", "terminated", "states",
                                                         "first") if getattr(self, k) is not None}
-        save_file(t, str(tmp), metadata={"trajectories": str(self.trajectories), "replayed": str(self.replayed)})
+        meta = {"trajectories": str(self.trajectories), "replayed": str(self.replayed), "until": self.until}
+        save_file(t, str(tmp), metadata=meta)
         tmp.replace(path)
 
     @classmethod
-    def load(cls, path: Path) -> DemoTransitions:
+    def load(cls, path: Path, until: str | None = None) -> DemoTransitions:
+        """A cache as saved; `until`: the demo_until it must have been replayed with (a cache from before the
+        option: success), else ValueError."""
         from safetensors import safe_open
 
         with safe_open(str(path), "pt") as f:
             meta = f.metadata()
         t = load_file(str(path))
-        return cls(**t, trajectories=int(meta["trajectories"]), replayed=int(meta["replayed"]))
+        d = cls(**t, trajectories=int(meta["trajectories"]), replayed=int(meta["replayed"]),
+                until=meta.get("until", "success"))
+        if until is not None and d.until != until:
+            raise ValueError(f"its demos were replayed with --demo-until {d.until}, the run has {until}")
+        f = d.first_steps()
+        ends = np.append(f[1:], len(d))
+        if len(f) != d.trajectories or f[0] != 0 or (ends <= f).any() or not all(d.terminated[a:b].any() for a, b in zip(f, ends)):
+            raise ValueError(f"its demo boundaries do not fit its {d.trajectories} demos of {len(d)} transitions")
+        return d
 
 
 def check_demos(demos: Path, task: str, control_mode: str) -> str:
@@ -80,9 +103,11 @@ def check_demos(demos: Path, task: str, control_mode: str) -> str:
 def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = True,
                  until: str = "success") -> DemoTransitions:
     """Replay the train split's trajectories; every array in float32 and finite, or a DataError naming the step.
-    Each is kept up to its first success (`until` "success") or whole ("end": the expert's steps after that
-    too, such as the rest of ManiSkill's StackCube planner opening the gripper; `terminated` marks every step
-    that ends in a success). A trajectory that never succeeds is left out."""
+    Each is kept up to its first success (`until` "success") or to its last ("end": the expert's steps after
+    the first too, such as the rest of ManiSkill's StackCube planner opening the gripper; `terminated` marks
+    every step that ends in a success). A trajectory that never succeeds is left out."""
+    if until not in ("success", "end"):
+        raise ValueError(f"until: success or end, got {until!r}")
     d = demo_trajectories(demos, "train")
     trajs = [t for t in d.trajectories if t.seed is not None]
     if not trajs:
@@ -115,8 +140,9 @@ def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = Tru
             if succeeded:
                 ok += 1
                 first.append(len(cols["obs"]))
+                last = len(rows["terminated"]) - rows["terminated"][::-1].index(True)  # to the last success
                 for k in cols:
-                    cols[k] += rows[k]
+                    cols[k] += rows[k][:last]
     finally:
         env.close()
     if ok == 0:
@@ -130,7 +156,8 @@ def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = Tru
         rewards=torch.tensor(cols["rewards"], dtype=torch.float32),
         next_obs=torch.from_numpy(np.stack(cols["next_obs"]).astype(np.float32)),
         terminated=torch.tensor(cols["terminated"], dtype=torch.bool), trajectories=ok, replayed=len(trajs),
-        states=torch.from_numpy(np.stack(cols["states"]).astype(np.float32)), first=torch.tensor(first, dtype=torch.int64))
+        states=torch.from_numpy(np.stack(cols["states"]).astype(np.float32)), first=torch.tensor(first, dtype=torch.int64),
+        until=until)
     for k in ("obs", "next_obs", "states"):
         bad = ~torch.isfinite(getattr(out, k)).all(1)
         if bad.any():

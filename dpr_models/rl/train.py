@@ -145,6 +145,7 @@ def _load(path: Path, hint: str = "") -> dict[str, torch.Tensor]:
 # What a run made before an option existed did, as that option's value: such a run resumes only with it.
 LEGACY = {"demo_resets": 0.0, "demo_reset_mode": "uniform", "demo_horizon_ratio": 0.0, "demo_horizon_min": 0,
           "demo_reset_trajectories": 0, "demo_until": "success"}
+REPLAY_OPTIONS = ("task", "demos", "control_mode", "demo_until")  # what shapes RUN/demos.safetensors
 DEMO_RESET_OPTIONS = ("demo_reset_mode", "demo_horizon_ratio", "demo_horizon_min", "reverse_step", "reverse_threshold",
                       "reverse_window", "demo_reset_trajectories")
 
@@ -158,9 +159,13 @@ def _comparable(cfg: dict) -> dict:
     return cfg
 
 
-def _check_resume(saved: dict, now: dict, where: Path) -> None:
-    """Options that must match on --resume (the run folder itself may have moved: `out` is not compared)."""
-    changed = resume_mismatch(_comparable(saved), _comparable(now), RESUMABLE, paths=("demos",))
+def _check_resume(saved: dict, now: dict, where: Path, only: tuple[str, ...] | None = None) -> None:
+    """Options that must match on --resume (the run folder itself may have moved: `out` is not compared); `only`:
+    just these."""
+    saved, now = _comparable(saved), _comparable(now)
+    if only is not None:
+        saved = {k: v for k, v in saved.items() if k in only}
+    changed = resume_mismatch(saved, now, RESUMABLE, paths=("demos",))
     if changed:
         raise ValueError(f"{where}: --resume with changed options ({'; '.join(changed)}); rerun with the run's options "
                          "or choose another --out")
@@ -205,7 +210,9 @@ def train(cfg: RLConfig) -> dict:
             if state is None:
                 raise ValueError(f"{ckpts / 'last' / 'state.json'}: missing or unreadable")
         elif prior is not None and prior.get("kind") == KIND:
-            _check_resume(prior, now, out)  # killed before its first checkpoint: it starts again in place
+            # stopped before its first checkpoint: it starts again in place, with the replayed demos it has (their
+            # options must match; the others may change, as nothing was trained)
+            _check_resume(prior, now, out, only=REPLAY_OPTIONS)
         else:
             raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
     elif out.exists() and any(out.iterdir()):
@@ -213,14 +220,13 @@ def train(cfg: RLConfig) -> dict:
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     out.mkdir(parents=True, exist_ok=True)
-    if state is None:  # the options first (completed once the envs are up): a start that fails in the replay resumes
-        (out / "config.json").write_text(json.dumps({**cfg.to_json(), "control_mode": control_mode, "kind": KIND},
-                                                    indent=1, sort_keys=True))
+    if state is None:  # the options first (completed once the envs are up): a start that fails after it resumes
+        write_json_atomic(out / "config.json", {**cfg.to_json(), "control_mode": control_mode, "kind": KIND})
     keep_dataset_metadata(Path(cfg.demos), out / "dataset")
     demo_file = out / "demos.safetensors"
     if demo_file.exists():
         try:
-            demos = DemoTransitions.load(demo_file)
+            demos = DemoTransitions.load(demo_file, cfg.demo_until)
         except (OSError, SafetensorError, KeyError, ValueError) as e:
             raise ValueError(f"{demo_file}: unreadable ({e}); delete it to replay the demos again") from None
     else:
@@ -231,13 +237,12 @@ def train(cfg: RLConfig) -> dict:
         if demos.states is None:
             raise ValueError(f"{demo_file}: holds no simulator states (replayed before --demo-resets existed); start a "
                              "new run with --demo-resets (it replays the demos' shards)")
-        states, obs, first = demos.states.numpy(), demos.obs.numpy(), demos.first_steps()
         k = cfg.demo_reset_trajectories
-        if k > len(first):
-            raise ValueError(f"--demo-reset-trajectories {k}: {cfg.demos} holds {len(first)} train trajectories")
-        if 0 < k < len(first):  # the first k demos (contiguous, in order)
-            states, obs, first = states[:first[k]], obs[:first[k]], first[:k]
-        starts = DemoStarts(states, obs, first, cfg.demo_resets,
+        if k > demos.trajectories:
+            raise ValueError(f"--demo-reset-trajectories {k}: only {demos.trajectories} of the {demos.replayed} train "
+                             f"demos in {cfg.demos} replayed to success")
+        idx, first = demos.start_steps(k or demos.trajectories)
+        starts = DemoStarts(demos.states.numpy()[idx], demos.obs.numpy()[idx], first, cfg.demo_resets,
                             reverse=cfg.demo_reset_mode == "reverse", horizon_ratio=cfg.demo_horizon_ratio,
                             horizon_min=cfg.demo_horizon_min)
     curriculum = None
@@ -256,7 +261,7 @@ def train(cfg: RLConfig) -> dict:
         config = {**cfg.to_json(), "control_mode": control_mode, "robot": ROBOT, "obs_dim": envs.obs_dim,
                   "act_dim": envs.act_dim, "squash": not cfg.on_policy, "demo_trajectories": demos.trajectories,
                   "demo_transitions": len(demos), "kind": KIND}
-        (out / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
+        write_json_atomic(out / "config.json", config)
         learner = Learner(cfg, envs.obs_dim, envs.act_dim, device)
         replay = None if cfg.on_policy else Replay(cfg.buffer_size, envs.obs_dim, envs.act_dim)
         buf_dir = out / "buffer"

@@ -40,7 +40,10 @@ def test_starts_are_the_demos_states_k_steps_before_their_success_and_bad_runs_a
     assert "of 2" in capsys.readouterr().out
     run = tmp_path / "run"  # bad runs: one line each
     shutil.copytree(dapg_run / "checkpoints" / "000000", run / "checkpoints" / "000000")
-    for args in ((tmp_path / "nothing",), (dapg_run, "--checkpoint", "999999"), (run,)):
+    garbled = tmp_path / "garbled"
+    shutil.copytree(run, garbled)
+    (garbled / "demos.safetensors").write_bytes(b"\xff" * 64)
+    for args in ((tmp_path / "nothing",), (dapg_run, "--checkpoint", "999999"), (garbled,), (run,)):
         assert main([str(x) for x in args]) == 1
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("demo_start_probe: error: ")

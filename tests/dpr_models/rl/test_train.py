@@ -52,6 +52,14 @@ def test_demos_replayed_to_their_end_keep_the_experts_steps_after_success(dapg_r
     assert len(whole) == train.steps > len(cut)  # every recorded step, the planner's ones after success too
     a, b = whole.first_steps(), cut.first_steps()
     ends_a, ends_b = np.append(a[1:], len(whole)), np.append(b[1:], len(cut))
+    import dataclasses
+
+    np.testing.assert_array_equal(dataclasses.replace(cut, first=None).first_steps(), b)  # a cache made before `first`
+    idx, starts = whole.start_steps(whole.trajectories)  # demo resets start up to each demo's first success only
+    torch.testing.assert_close(whole.obs[idx], cut.obs)
+    np.testing.assert_array_equal(starts, b)
+    with pytest.raises(ValueError, match="--demo-until end, the run has success"):
+        DemoTransitions.load(tmp_path / "d.safetensors", "success")
     for j, t in enumerate(train.trajectories):
         assert ends_a[j] - a[j] == len(t.actions)
         n = ends_b[j] - b[j]  # the cut replay is the start of the whole one, to the step of its first success
@@ -170,7 +178,9 @@ def test_bad_input_is_one_line_and_creates_nothing(ms3_demos, tmp_path, capsys, 
     (["--demo-resets", "1.5"], "--demo-resets is a share of episodes, in [0, 1]"),
     (["--demo-resets", "0.5", "--algo", "ppo"], "--algo ppo learns from scratch"),
     (["--demo-resets", "0.5", "--sim-backend", "physx_cuda"], "not yet written for batched GPU envs"),
-    (["--demo-reset-mode", "reverse"], "needs --demo-resets > 0"),
+    (["--demo-reset-mode", "reverse"], "--demo-reset-mode reverse needs --demo-resets > 0"),
+    (["--demo-reset-trajectories", "5"], "--demo-reset-trajectories needs --demo-resets > 0"),
+    (["--demo-resets", "0.5", "--demo-reset-trajectories", "-1"], "--demo-reset-trajectories must be a finite number"),
     (["--demo-horizon-ratio", "inf"], "--demo-horizon-ratio must be a finite number >= 0"),
 ])
 def test_bad_options_are_refused_while_parsing(ms3_demos, tmp_path, capsys, extra, message):
@@ -352,6 +362,10 @@ def test_runs_made_before_an_option_existed_resume_only_with_what_they_did():
     with pytest.raises(ValueError, match="--demo-horizon-ratio 3.0 "):  # it ran to the task's horizon
         _check_resume(before_limits, now(demo_resets=0.5), Path("o"))
     _check_resume(before_limits, now(demo_resets=0.5, demo_horizon_ratio=0.0), Path("o"))
+    before_k = {k: v for k, v in now(demo_resets=0.5).items() if k != "demo_reset_trajectories"}  # from every demo
+    _check_resume(before_k, now(demo_resets=0.5), Path("o"))
+    with pytest.raises(ValueError, match="--demo-reset-trajectories 10 "):
+        _check_resume(before_k, now(demo_resets=0.5, demo_reset_trajectories=10), Path("o"))
     before_until = {k: v for k, v in now().items() if k != "demo_until"}  # its demos were cut at their success
     _check_resume(before_until, now(), Path("o"))
     with pytest.raises(ValueError, match="--demo-until end "):
@@ -384,14 +398,13 @@ def test_a_reverse_curriculum_run_reports_demo_started_episodes_and_keeps_its_st
     out = tmp_path / "rc"
     args = ["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out), "--workers", "2",
             "--demo-resets", "0.5", "--demo-reset-mode", "reverse", "--eval-every", "0", *TINY]
-    bad = [*args, "--total-env-steps", "100", "--demo-reset-trajectories", "99"]
-    assert main(bad) == 1
-    assert "--demo-reset-trajectories 99: " in capsys.readouterr().err
-    assert main([*bad, "--resume"]) == 1  # a start that failed after its replay resumes in place (and fails alike)
-    assert "--demo-reset-trajectories 99: " in capsys.readouterr().err
-    shutil.rmtree(out)
+    assert main([*args, "--total-env-steps", "100", "--demo-reset-trajectories", "99"]) == 1
+    assert "--demo-reset-trajectories 99: only 3 of the 3 train demos" in capsys.readouterr().err
+    replayed = (out / "demos.safetensors").stat().st_mtime_ns
+    # a start that failed after its replay resumes in place, with other options than the replay's, and its demos
     args = [*args, "--demo-reset-trajectories", "2"]  # the curriculum over the first two train demos only
-    assert main([*args, "--total-env-steps", "100"]) == 0
+    assert main([*args, "--total-env-steps", "100", "--resume"]) == 0
+    assert (out / "demos.safetensors").stat().st_mtime_ns == replayed
     state = (out / "checkpoints" / "last").resolve() / "state.json"
     st = json.loads(state.read_text())
     assert len(st["curriculum"]["recent"]) == len(st["curriculum"]["pointers"])
