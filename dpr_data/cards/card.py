@@ -57,6 +57,11 @@ def _wds_urls(split: dict) -> str:
     return pattern.replace("*", "000000") if n == 1 else pattern.replace("*", f"{{000000..{n - 1:06d}}}")
 
 
+def has_images(m: Manifest) -> bool:
+    """Whether the build's samples hold images (a state-only demos build, collect-demos --no-cameras, has none)."""
+    return m.kind == SCANNET_KIND or bool((m.model_extra or {}).get("cameras"))
+
+
 def template_context(out: Path, m: Manifest, features, sample_key: str | None, preview: str) -> dict:
     """Everything the template shows (plain data; also what the tests compare against)."""
     extra = m.model_extra or {}
@@ -70,7 +75,7 @@ def template_context(out: Path, m: Manifest, features, sample_key: str | None, p
                                    for k, v in m.config.items()}, indent=1, sort_keys=True),
         "splits": splits, "shards": shard_table(m), "files": file_checksums(out),
         "features": features, "sample_key": sample_key, "wds_urls": _wds_urls(splits[0]),
-        "preview": preview, "size": human_size, "vec": _vec,
+        "preview": preview if has_images(m) else None, "size": human_size, "vec": _vec,
     }
     if m.kind == SCANNET_KIND:
         ctx["scannet"] = scannet_stats(out, m)
@@ -109,13 +114,18 @@ def write_card(out: str | os.PathLike, dest: str | os.PathLike | None = None, sa
     card = build_card(out, PREVIEW_NAME, pretty_name)
     dest.mkdir(parents=True, exist_ok=True)
     tmp_png = dest / f".{PREVIEW_NAME}.tmp.png"  # cv2 picks the encoder by the suffix
-    try:
-        write_preview(out, tmp_png, samples=samples)
-    except DprDataError as e:
-        tmp_png.unlink(missing_ok=True)
-        raise CardError(f"{out}: cannot draw the sample grid: {e}") from None
+    grid = has_images(read_manifest(out))
+    if grid:
+        try:
+            write_preview(out, tmp_png, samples=samples)
+        except DprDataError as e:
+            tmp_png.unlink(missing_ok=True)
+            raise CardError(f"{out}: cannot draw the sample grid: {e}") from None
     tmp_md = dest / f".{CARD_NAME}.tmp"
     card.save(tmp_md)
-    os.replace(tmp_png, dest / PREVIEW_NAME)
+    if grid:
+        os.replace(tmp_png, dest / PREVIEW_NAME)
+    else:  # a state-only build: no grid, and none left over from an earlier card
+        (dest / PREVIEW_NAME).unlink(missing_ok=True)
     os.replace(tmp_md, dest / CARD_NAME)
     return dest / CARD_NAME

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..errors import DprDataError
 from ..shards.decode import DecodeError, decode_member
 from .pretrain import MEAN, STD
 from .root import ShardRoot
@@ -39,12 +40,19 @@ def _ms(d: dict) -> tuple[np.ndarray, np.ndarray]:
     return mean, np.where(std > 1e-6, std, 1.0).astype(np.float32)
 
 
+def check_has_images(manifest_extra: dict, root) -> None:
+    """A BC policy reads the camera views: a state-only demos build (collect-demos --no-cameras) has none."""
+    if not manifest_extra.get("cameras"):
+        raise DprDataError(f"{root}: a state-only demos build (collect-demos --no-cameras): no camera images for a BC "
+                           "policy (collect the demos with their cameras; state experts train on it with dpr-train dapg)")
+
+
 class BCTransform:
     def __init__(self, manifest_extra: dict, stats: dict | None, depth: bool = False):
         self.cameras = list(manifest_extra["cameras"])
         self.groups = [(g["name"], g["start"], g["stop"]) for g in manifest_extra["proprio_groups"]]
         self.action_dim = int(manifest_extra["action_dim"])
-        self.image_size = int(manifest_extra["image_size"])
+        self.image_size = int(manifest_extra["image_size"]) if self.cameras else None  # None: a state-only build
         self.depth = depth
         self.stats = stats
         if stats is not None:
@@ -132,6 +140,7 @@ def bc_loader(path: str | os.PathLike, split: str = "train", *, batch_size: int,
     loader = ShardLoader(root, split, None, collate, batch_size=batch_size, seed=seed, num_workers=num_workers,
                          kind="maniskill-demos", **kwargs)
     stats = read_stats(root) if normalize else None  # after the manifest: a wrong folder is named as such
+    check_has_images(loader.manifest.model_extra, root)
     if depth and not loader.manifest.model_extra.get("depth"):
         raise ValueError(f"{root}: demos recorded without depth (collect or convert them with --depth)")
     loader.transform = BCTransform(loader.manifest.model_extra, stats, depth)

@@ -59,12 +59,11 @@ def _build_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None
 
         torch.set_num_threads(1)  # one env process per core: the policy must not take the others
         from .experts.policy import load_expert
-        from .rollout import GOALS, ROBOT, StepRecorder
+        from .rollout import GOALS, ROBOT, StepRecorder, recording_obs
         from .runtime import check_action_size, make_env
 
-        env = make_env(cfg.task, robot_uids=ROBOT, max_episode_steps=cfg.max_episode_steps,
-                       obs_mode="rgbd" if cfg.depth else "rgb", control_mode=cfg.control_mode,
-                       sensor_configs=dict(width=cfg.image_size, height=cfg.image_size, shader_pack=cfg.shader))
+        env = make_env(cfg.task, robot_uids=ROBOT, max_episode_steps=cfg.max_episode_steps, control_mode=cfg.control_mode,
+                       **recording_obs(cfg.image_size, cfg.depth, cfg.shader, cfg.cameras))
         expert = load_expert(cfg.policy_path, cfg.expert_name)
         if getattr(expert, "action_dim", None) is not None:
             check_action_size(env, expert.action_dim, f"--expert {cfg.expert}")
@@ -74,7 +73,7 @@ def _build_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None
     from .rollout import RenderEnvs
 
     _ENVS = RenderEnvs.create(cfg.task, cfg.control_mode, cfg.image_size, cfg.depth, cfg.max_episode_steps,
-                              wrap_joint=ActionRecorder, shader=cfg.shader)
+                              wrap_joint=ActionRecorder, shader=cfg.shader, cameras=cfg.cameras)
 
 
 def _attempt(cfg: CollectDemosConfig, staging: Path, k: int) -> dict:
@@ -142,7 +141,7 @@ def _collect(cfg: CollectDemosConfig) -> Manifest:
         from .experts.policy import check_compatible, load_expert
 
         check_compatible(load_expert(cfg.policy_path, cfg.expert_name), cfg.task, cfg.control_mode, cfg.image_size, cfg.depth,
-                         cfg.shader, cfg.expert)
+                         cfg.shader, cfg.expert, cfg.cameras)
     else:
         from .experts.motion_planning import solutions
 
@@ -199,7 +198,8 @@ def _collect(cfg: CollectDemosConfig) -> Manifest:
 
     manifest = Manifest(
         kind=KIND, config=cfg.output_config(), task=cfg.task, control_mode=cfg.control_mode, **staged[0].layout,
-        image_size=cfg.image_size, depth=cfg.depth, shader=cfg.shader, robot=ROBOT, max_episode_steps=cfg.max_episode_steps,
+        image_size=cfg.image_size if cfg.cameras else None, depth=cfg.depth, shader=cfg.shader if cfg.cameras else None,
+        robot=ROBOT, max_episode_steps=cfg.max_episode_steps,
         expert=cfg.expert, attempts=len(considered), trajectories=N, successes=N,
         success_rate=N / len(considered), planner_success_rate=sum(r["planner_success"] for r in considered) / len(considered),
         source=f"ManiSkill {_maniskill_version()} {cfg.expert}",

@@ -69,6 +69,9 @@ class CollectDemosConfig(DemosOutput):
     """Side of the square camera images."""
     depth: bool = False
     """Also record each camera's depth (uint16 mm)."""
+    cameras: bool = True
+    """Render the camera views. --no-cameras: a state-only build (seeds, actions, proprioception; no images), the
+    demos a state expert (`dpr-train dapg`) learns from, made without the renderer (BC needs the images)."""
     shader: Literal["minimal", "default", "rt", "rt-med", "rt-fast"] = "minimal"
     """SAPIEN shader pack of the cameras: minimal (ManiSkill's default for sensors, fastest), default, or the ray
     tracers (rt*: a GPU renderer's job)."""
@@ -90,6 +93,14 @@ class CollectDemosConfig(DemosOutput):
                 raise ConfigError(f"--expert {self.expert!r}: choose motion-planning or NAME:PATH with NAME one of "
                                   f"{', '.join(expert_names()) or '(none registered: reinstall dpr)'}")
         self._check_positive("num_trajectories", "image_size", "max_episode_steps")
+        if self.depth and not self.cameras:
+            raise ConfigError("--depth needs the cameras: drop --no-cameras")
+
+    def output_config(self) -> dict:
+        d = super().output_config()
+        if d["cameras"]:  # a build with cameras is identified as before the option existed
+            d.pop("cameras")
+        return d
 
     @property
     def policy_path(self) -> str | None:

@@ -67,7 +67,7 @@ class StepRecorder(gym.Wrapper):
         stack = lambda d: {k: np.stack([o[k] for o in d]) for k in d[0]}  # noqa: E731
         agent = stack([o["agent"] for o in obs])
         extra = stack([o["extra"] for o in obs])
-        cams = {c: stack([o["sensor_data"][c] for o in obs]) for c in obs[0]["sensor_data"]}
+        cams = {c: stack([o["sensor_data"][c] for o in obs]) for c in obs[0].get("sensor_data", {})}  # none: state only
         goal = None if self.goals[0] is None else np.stack(self.goals[:-1]).astype(np.float32)
         groups = proprio_groups(agent, extra, goal, where=source)
         rgb, dep = camera_images(cams, depth, where=source)
@@ -76,6 +76,14 @@ class StepRecorder(gym.Wrapper):
         return Trajectory(task=task, seed=seed, images=rgb, depths=dep, proprio=groups, goal=groups["goal_pos"],
                           actions=np.stack(self.actions), rewards=np.array(self.rewards, np.float32),
                           success=np.array(self.success), done=done, source=source)
+
+
+def recording_obs(image_size: int, depth: bool, shader: str, cameras: bool = True) -> dict:
+    """The recording env's observation options: both cameras (rgb or rgbd), or the state alone (no renderer)."""
+    if not cameras:
+        return {"obs_mode": "state_dict"}
+    return {"obs_mode": "rgbd" if depth else "rgb",
+            "sensor_configs": dict(width=image_size, height=image_size, shader_pack=shader)}
 
 
 @dataclass
@@ -91,11 +99,10 @@ class RenderEnvs:
 
     @classmethod
     def create(cls, task: str, control_mode: str, image_size: int, depth: bool, max_episode_steps: int,
-               wrap_joint: Callable = lambda e: e, shader: str = "minimal") -> RenderEnvs:
+               wrap_joint: Callable = lambda e: e, shader: str = "minimal", cameras: bool = True) -> RenderEnvs:
         common = dict(robot_uids=ROBOT, max_episode_steps=max_episode_steps)
         joint = wrap_joint(make_env(task, obs_mode="none", control_mode="pd_joint_pos", **common))
-        rec = make_env(task, obs_mode="rgbd" if depth else "rgb", control_mode=control_mode,
-                       sensor_configs=dict(width=image_size, height=image_size, shader_pack=shader), **common)
+        rec = make_env(task, control_mode=control_mode, **recording_obs(image_size, depth, shader, cameras), **common)
         return cls(task, joint, StepRecorder(rec, GOALS.get(task)), control_mode, depth)
 
     def render_joint_actions(self, joint_actions: np.ndarray, seed: int, source: str) -> Trajectory:

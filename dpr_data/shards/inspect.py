@@ -30,8 +30,9 @@ def summarize(out: str | os.PathLike) -> str:
                      f"successful) from {extra.get('attempts')} attempts of {extra.get('expert')} (success rate "
                      f"{extra.get('success_rate', 0):.0%}); control mode {extra.get('control_mode')}, action dim "
                      f"{extra.get('action_dim')}, episode limit {extra.get('max_episode_steps')}")
-        lines.append(f"cameras {', '.join(extra.get('cameras', []))} at {extra.get('image_size')} px"
-                     f"{' with depth' if extra.get('depth') else ''}; proprio groups "
+        cams = (f"cameras {', '.join(extra['cameras'])} at {extra.get('image_size')} px"
+                f"{' with depth' if extra.get('depth') else ''}" if extra.get("cameras") else "no cameras (state only)")
+        lines.append(f"{cams}; proprio groups "
                      + ", ".join(f"{g['name']}({g['stop'] - g['start']})" for g in extra.get("proprio_groups", [])))
     if m.scenes:
         status = Counter(s.status for s in m.scenes.values())

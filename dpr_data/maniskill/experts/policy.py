@@ -61,10 +61,12 @@ def load_expert(path: str | Path, name: str = "policy") -> PolicyExpert:
 
 
 def check_compatible(expert: PolicyExpert, task: str, control_mode: str, image_size: int, depth: bool, shader: str,
-                     where: str) -> None:
+                     where: str, cameras: bool = True) -> None:
     """The recording settings must be those the policy was trained with (one line naming the flag otherwise)."""
     if expert.task != task:
         raise ConfigError(f"{where}: the policy was trained on {expert.task}, not {task}")
+    if expert.cameras and not cameras:
+        raise ConfigError(f"{where}: the policy reads the {', '.join(expert.cameras)} views; drop --no-cameras")
     if expert.shader is not None and expert.shader != shader:
         raise ConfigError(f"{where}: the policy's images were rendered with the {expert.shader!r} shader; pass "
                           f"--shader {expert.shader}")

@@ -125,6 +125,49 @@ def test_stack_cube_has_both_views_its_goal_and_depth_when_asked(tmp_path, monke
     assert b["images"].shape[1] == 4  # RGB + depth channel for the rgbd variant
 
 
+def test_no_cameras_writes_the_same_steps_without_images_and_bc_refuses_it(pickcube, tmp_path):
+    """--no-cameras: a state-only build of the same attempts, whose actions, goals and proprioception are the
+    camera build's exactly (the renderer changes nothing of the physics), plus the object state a state observation
+    exposes; a BC loader names it in one line; its card says what it holds."""
+    from dpr_data.errors import ConfigError, DprDataError
+    from dpr_data.loaders import bc_loader, demo_trajectories
+    from dpr_data.shards.inspect import summarize
+
+    task_dir, m = pickcube
+    s = collect_demos(CollectDemosConfig(task="PickCube-v1", out=str(tmp_path), num_trajectories=3, workers=1,
+                                         cameras=False, progress=False))
+    state_dir = tmp_path / "PickCube-v1"
+    assert verify(state_dir).ok and s.cameras == [] and s.image_size is None
+    assert s.config["cameras"] is False and "cameras" not in m.config
+    groups = {g["name"]: slice(g["start"], g["stop"]) for g in s.proprio_groups}
+    assert m.proprio_groups == s.proprio_groups[:len(m.proprio_groups)] and "obj_pose" in groups
+    with_cams, state = task_samples(task_dir), task_samples(state_dir)
+    assert set(state) == set(with_cams) and len(state) > 30
+    for key, got in state.items():
+        assert not any(k.endswith("png") for k in got), key
+        for member in ("action.npy", "goal.npy", "json"):
+            assert got[member] == with_cams[key][member], (key, member)
+        want = decode_member("npy", with_cams[key]["proprio.npy"])
+        np.testing.assert_array_equal(decode_member("npy", got["proprio.npy"])[:len(want)], want, err_msg=key)
+    assert [t.seed for t in demo_trajectories(state_dir).trajectories] == [t.seed for t in demo_trajectories(task_dir).trajectories]
+    assert "no cameras (state only)" in summarize(state_dir)
+    from dpr_data.cards.card import write_card
+    from dpr_data.cards.check import check_card
+
+    (state_dir / "samples.png").write_bytes(b"an earlier card's grid")
+    text = write_card(state_dir).read_text()
+    assert "no camera view (a state-only build" in text and "no images" in text and "demo_trajectories(" in text
+    assert "![" not in text and not (state_dir / "samples.png").exists() and check_card(state_dir) == []
+    from dpr_data.loaders import OnlineObservations
+
+    seeds = OnlineObservations(state_dir, normalize=False).eval_seeds(5)  # a state expert's held-out seeds
+    assert len(set(seeds)) == 5 and not set(seeds) & {t.seed for t in demo_trajectories(state_dir).trajectories}
+    with pytest.raises(DprDataError, match="state-only demos build"):
+        bc_loader(state_dir, "train", batch_size=2)
+    with pytest.raises(ConfigError, match="--depth needs the cameras"):
+        CollectDemosConfig(task="PickCube-v1", out=str(tmp_path), depth=True, cameras=False)
+
+
 @pytest.mark.slow  # 80 s; the same worker_pool's Ctrl-C is tested in make test by build-scannet's and engines/test_local.py
 def test_ctrl_c_mid_collection_is_one_line_and_a_rerun_resumes_to_the_same_bytes(pickcube, tmp_path):
     """Ctrl-C while collecting with 2 workers: one line, every worker ended; resumed with 1 worker, the output is
