@@ -65,7 +65,10 @@ def card_data(m: Manifest, features: list[Feature], pretty_name: str | None = No
     total_bytes = sum(s["num_bytes"] for s in splits)
     extra = {}
     if m.kind == DEMOS_KIND:
-        extra["tags"] = [*KIND_METADATA[m.kind]["tags"], (m.model_extra or {}).get("task")]
+        tags = KIND_METADATA[m.kind]["tags"]
+        if not (m.model_extra or {}).get("cameras"):  # a state-only build: for RL experts, not behaviour cloning
+            tags = [t for t in tags if t != "behavior-cloning"]
+        extra["tags"] = [*tags, (m.model_extra or {}).get("task")]
     return DatasetCardData(
         pretty_name=pretty_name or _pretty_name(m),
         size_categories=[size_category(sum(s["num_examples"] for s in splits))],

@@ -25,7 +25,7 @@ from ..errors import DprDataError
 from ..maniskill.observations import camera_images, flatten, proprio_groups
 from ..maniskill.runtime import check_action_size  # noqa: F401  (re-exported for the trainers)
 from ..shards.manifest import INDEX_NAME, read_manifest
-from .bc import BCTransform, read_stats
+from .bc import BCTransform, check_has_images, read_stats
 from .root import check_kind
 
 KIND = "maniskill-demos"
@@ -84,6 +84,7 @@ class OnlineObservations:
         from ..maniskill.rollout import ROBOT
         from ..maniskill.runtime import make_env
 
+        check_has_images(self.extra, self.root)  # the BC policies' env renders the dataset's cameras
         cfg = self.extra.get("config", {})
         steps = max_episode_steps or int(self.extra.get("max_episode_steps") or cfg.get("max_episode_steps") or 300)
         size = int(self.extra["image_size"])

@@ -100,6 +100,9 @@ class CollectDemosConfig(DemosOutput):
         d = super().output_config()
         if d["cameras"]:  # a build with cameras is identified as before the option existed
             d.pop("cameras")
+        else:  # nothing is rendered: the camera options change nothing written
+            for k in ("image_size", "shader"):
+                d.pop(k)
         return d
 
     @property

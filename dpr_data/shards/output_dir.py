@@ -25,8 +25,11 @@ from .manifest import MANIFEST_NAME, Manifest, read_manifest
 
 
 def config_diff(old: dict, new: dict) -> str:
+    """The options that differ; one absent from a config shows as "(not set)" (collect-demos leaves cameras out
+    of a camera build's options, and the camera options out of a state-only one's)."""
     keys = sorted(set(old) | set(new))
-    return ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in keys if old.get(k) != new.get(k))
+    show = lambda d, k: repr(d[k]) if k in d else "(not set)"  # noqa: E731
+    return ", ".join(f"{k}: {show(old, k)} -> {show(new, k)}" for k in keys if old.get(k, ...) != new.get(k, ...))
 
 
 def remove_temporaries(out: Path) -> None:

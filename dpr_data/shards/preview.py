@@ -46,6 +46,9 @@ def write_preview(out: str | os.PathLike, path: str | os.PathLike, samples: int 
             cv2.putText(row, key, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
             rows.append(row)
     if not rows:
+        extra = (read_manifest(out).model_extra or {}) if (Path(out) / "manifest.json").is_file() else {}
+        if extra.get("cameras") == []:
+            raise ShardError(f"{out}: a state-only demos build (collect-demos --no-cameras): no images to preview")
         raise ShardError(f"{out}: no image samples to preview")
     width = max(r.shape[1] for r in rows)
     sheet = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)

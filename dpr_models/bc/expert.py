@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dpr_data.loaders import OnlineObservations
+from dpr_data.loaders import OnlineObservations, check_has_images
 
 from ..devices import to_device
 from .evaluate import load_policy, resolve_checkpoint
@@ -22,6 +22,7 @@ class BCExpert:
         self.policy, cfg = load_policy(self.checkpoint, device)
         self.device = torch.device(device)
         self.obs = OnlineObservations(dataset_of(self.checkpoint, cfg), depth=cfg["spec"]["in_channels"] == 4)
+        check_has_images(self.obs.extra, self.obs.root)
         self.task = self.obs.task
         self.shader = self.obs.shader
         self.control_mode = self.obs.extra["control_mode"]

@@ -137,7 +137,7 @@ def test_no_cameras_writes_the_same_steps_without_images_and_bc_refuses_it(pickc
     s = collect_demos(CollectDemosConfig(task="PickCube-v1", out=str(tmp_path), num_trajectories=3, workers=1,
                                          cameras=False, progress=False))
     state_dir = tmp_path / "PickCube-v1"
-    assert verify(state_dir).ok and s.cameras == [] and s.image_size is None
+    assert verify(state_dir).ok and s.cameras == [] and s.image_size is None and s.shader is None
     assert s.config["cameras"] is False and "cameras" not in m.config
     groups = {g["name"]: slice(g["start"], g["stop"]) for g in s.proprio_groups}
     assert m.proprio_groups == s.proprio_groups[:len(m.proprio_groups)] and "obj_pose" in groups
@@ -156,12 +156,23 @@ def test_no_cameras_writes_the_same_steps_without_images_and_bc_refuses_it(pickc
 
     (state_dir / "samples.png").write_bytes(b"an earlier card's grid")
     text = write_card(state_dir).read_text()
-    assert "no camera view (a state-only build" in text and "no images" in text and "demo_trajectories(" in text
+    assert "tar shards, state only (no camera" in text and "no images" in text and "demo_trajectories(" in text
+    assert "behavior-cloning" not in text.split("---")[1] and "renders" not in text  # its tags and caveats
     assert "![" not in text and not (state_dir / "samples.png").exists() and check_card(state_dir) == []
     from dpr_data.loaders import OnlineObservations
 
     seeds = OnlineObservations(state_dir, normalize=False).eval_seeds(5)  # a state expert's held-out seeds
     assert len(set(seeds)) == 5 and not set(seeds) & {t.seed for t in demo_trajectories(state_dir).trajectories}
+    with pytest.raises(DprDataError, match="state-only demos build"):  # a BC policy's evaluation env: named
+        OnlineObservations(state_dir).make_env()
+    # a rerun resumes whatever the camera options (nothing rendered); with cameras it is another build
+    again = collect_demos(CollectDemosConfig(task="PickCube-v1", out=str(tmp_path), num_trajectories=3, image_size=64,
+                                             shader="default", cameras=False, progress=False))
+    assert again.model_dump() == s.model_dump()
+    from dpr_data.errors import OutputError
+
+    with pytest.raises(OutputError, match=r"cameras: False -> \(not set\)"):
+        collect_demos(CollectDemosConfig(task="PickCube-v1", out=str(tmp_path), num_trajectories=3, progress=False))
     with pytest.raises(DprDataError, match="state-only demos build"):
         bc_loader(state_dir, "train", batch_size=2)
     with pytest.raises(ConfigError, match="--depth needs the cameras"):

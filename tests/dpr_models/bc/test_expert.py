@@ -31,6 +31,8 @@ def test_entry_point_loads_the_run_and_rolls_it_out_in_the_recording_env(run, tm
                        (("PickCube-v1", "pd_joint_pos", 128, False, "minimal"), "--control-mode pd_ee_delta_pose")):
         with pytest.raises(ConfigError, match=flag):
             check_compatible(expert, *args, "x")
+    with pytest.raises(ConfigError, match="reads the base_camera views; drop --no-cameras"):
+        check_compatible(expert, "PickCube-v1", "pd_ee_delta_pose", 128, False, "minimal", "x", cameras=False)
     env = make_env("PickCube-v1", robot_uids=ROBOT, obs_mode="rgb", control_mode=expert.control_mode,
                    max_episode_steps=10, sensor_configs=dict(width=128, height=128))
     rec = StepRecorder(env, GOALS.get("PickCube-v1"))

@@ -22,6 +22,7 @@ def test_entry_points_load_the_run_under_its_own_family(dapg_run):
     assert (expert.task, expert.control_mode, expert.image_size, expert.cameras) == \
         ("PickCube-v1", "pd_ee_delta_pose", None, [])
     check_compatible(expert, "PickCube-v1", "pd_ee_delta_pose", 64, False, "default", "x")  # any images
+    check_compatible(expert, "PickCube-v1", "pd_ee_delta_pose", 128, False, "minimal", "x", cameras=False)  # or none
     with pytest.raises(ConfigError, match="trained on PickCube-v1, not StackCube-v1"):
         check_compatible(expert, "StackCube-v1", "pd_ee_delta_pose", 128, False, "minimal", "x")
     with pytest.raises(ConfigError, match="--control-mode pd_ee_delta_pose"):
