@@ -9,6 +9,9 @@ RUN is a `dpr-train dapg` run folder (its demos.safetensors, replayed with --dem
 its first --demos train demos; an episode succeeds if the task reports success within --steps steps.
 --replay acts with the demo's own recorded actions instead, a control: every start then succeeds after its K
 steps (or a step or two early: a state set mid-episode is not bit-exact, contacts settle anew).
+It also prints how well the policy's mean action fits the demos' actions on all of the run's demo transitions,
+per action dimension (the demos' std, the RMSE, R²): a policy that fits its demos well and still fails from
+them fails by its closed loop, not by underfitting.
 """
 
 from __future__ import annotations
@@ -44,6 +47,12 @@ def probe(run: Path, checkpoint: str, offsets: list[int], demos: int, steps: int
         raise ValueError(f"{cache}: unreadable ({type(e).__name__}: {e})") from None
     if d.states is None:
         raise ValueError(f"{cache}: holds no simulator states (replayed before --demo-resets existed)")
+    with torch.no_grad():
+        fitted = torch.cat([policy.act(d.obs[i:i + 8192]) for i in range(0, len(d), 8192)])
+    err = ((fitted - d.actions) ** 2).mean(0)
+    var = d.actions.var(0, unbiased=False)
+    fit = [{"dim": j, "demo_std": float(var[j].sqrt()), "rmse": float(err[j].sqrt()),
+            "r2": float(1 - err[j] / var[j]) if var[j] > 0 else None} for j in range(d.actions.shape[1])]
     first = d.first_steps()
     ends = np.append(first[1:], len(d))
     picked = list(range(min(demos, len(first))))
@@ -83,7 +92,7 @@ def probe(run: Path, checkpoint: str, offsets: list[int], demos: int, steps: int
         torch.set_num_threads(threads)
         env.close()
     return {"task": cfg["task"], "checkpoint": str(ckpt), "actor": "demo actions" if replay else "mean action",
-            "steps": steps, "rows": rows}
+            "steps": steps, "rows": rows, "fit": fit, "transitions": len(d)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -113,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     print_table(["steps before success", "succeeded"],
                 [[r["steps_before_success"], f"{r['succeeded']} of {r['demos']}"] for r in res["rows"]], a.markdown)
     print(f"({res['task']}, {res['checkpoint']}, {res['actor']}, up to {res['steps']} steps)")
+    print_table(["action dim", "demos' std", "RMSE", "R²"],
+                [[f["dim"], f"{f['demo_std']:.4f}", f"{f['rmse']:.4f}", "-" if f["r2"] is None else f"{f['r2']:.3f}"]
+                 for f in res["fit"]], a.markdown)
+    print(f"(the policy's mean action against the demos' on all {res['transitions']} demo transitions)")
     if a.out:
         a.out.write_text(json.dumps(res, indent=1))
     return 0

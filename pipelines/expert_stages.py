@@ -3,10 +3,12 @@ stage flags (the boolean entries of ManiSkill's `info`: StackCube's is_cubeA_gra
 was ever true, next to the success rate. A progress signal for a run still at 0% success.
 
     python pipelines/expert_stages.py RUN [--checkpoint best|last] [--episodes 20] [--eval-seed 0] [--demos D]
-                                          [--out F.json]
+                                          [--seeds heldout|train] [--out F.json]
 
 RUN is a `dpr-train dapg` run folder or a shipped expert (experts/<task>); episodes start from the demos'
 held-out seeds (as `dpr-train eval`), in one state env, with the mean action, until success or the horizon.
+`--seeds train`: from the first train demos' own seeds instead, the starts the policy was fitted on (a policy
+that fails there too fails by its closed loop drifting from the demos' states, not by new scenes).
 """
 
 from __future__ import annotations
@@ -35,10 +37,11 @@ def _flag(value) -> bool | None:
     return None
 
 
-def stages(run: Path, which: str, episodes: int, eval_seed: int, demos: Path | None = None) -> dict:
+def stages(run: Path, which: str, episodes: int, eval_seed: int, demos: Path | None = None,
+           split: str = "heldout") -> dict:
     import torch
 
-    from dpr_data.loaders import check_action_size
+    from dpr_data.loaders import OnlineObservations, check_action_size
     from dpr_models.checkpoint import run_folder
     from dpr_models.rl.envs import make_state_env
     from dpr_models.rl.evaluate import eval_seeds
@@ -48,7 +51,12 @@ def stages(run: Path, which: str, episodes: int, eval_seed: int, demos: Path | N
     policy, cfg = load_state_policy(ckpt)
     run_dir = run_folder(ckpt)
     dataset = demos or (run_dir / "dataset" if (run_dir / "dataset").is_dir() else Path(cfg.get("demos", run_dir)))
-    seeds = eval_seeds(dataset, episodes, eval_seed)
+    if split == "train":
+        seeds = OnlineObservations(dataset, normalize=False).split_seeds("train")[:episodes]
+        if not seeds:
+            raise ValueError(f"{dataset}: no train trajectory records its seed")
+    else:
+        seeds = eval_seeds(dataset, episodes, eval_seed)
     horizon = int(cfg["max_episode_steps"])
     env = make_state_env(cfg["task"], cfg["control_mode"], horizon, cfg.get("robot"))
     threads = torch.get_num_threads()
@@ -76,7 +84,7 @@ def stages(run: Path, which: str, episodes: int, eval_seed: int, demos: Path | N
         torch.set_num_threads(threads)
         env.close()
     return {"task": cfg["task"], "checkpoint": str(ckpt), "iteration": cfg.get("iteration"), "episodes": len(seeds),
-            "eval_seed": eval_seed, "max_episode_steps": horizon, "seeds": seeds,
+            "seeds_from": split, "eval_seed": eval_seed, "max_episode_steps": horizon, "seeds": seeds,
             "ever_true": {k: counts[k] / len(seeds) for k in sorted(names)}}
 
 
@@ -88,6 +96,8 @@ def main() -> int:
     ap.add_argument("--eval-seed", type=int, default=0)
     ap.add_argument("--demos", type=Path, help="the demos whose held-out seeds to play (default: the expert's "
                     "dataset/, else the run's --demos)")
+    ap.add_argument("--seeds", default="heldout", choices=["heldout", "train"],
+                    help="play the held-out seeds (default) or the first train demos' own seeds")
     ap.add_argument("--out", type=Path, help="also write the result as JSON")
     ap.add_argument("--markdown", action="store_true", help="the table as Markdown (for the README)")
     a = ap.parse_args()
@@ -96,7 +106,7 @@ def main() -> int:
     from dpr_data.errors import DprDataError
 
     try:
-        res = stages(a.run, a.checkpoint, a.episodes, a.eval_seed, a.demos)
+        res = stages(a.run, a.checkpoint, a.episodes, a.eval_seed, a.demos, a.seeds)
     except KeyError as e:
         print(f"expert_stages: error: {a.run}: its config.json has no {e} (not a dapg run?)", file=sys.stderr)
         return 1
@@ -104,8 +114,9 @@ def main() -> int:
         print(f"expert_stages: error: {str(e).splitlines()[0]}", file=sys.stderr)
         return 1
     print_table(["flag", "episodes ever true"], [[k, f"{v:.0%}"] for k, v in res["ever_true"].items()], a.markdown)
-    print(f"({res['task']}, {res['checkpoint']} (iteration {res['iteration']}), {res['episodes']} held-out episodes, "
-          f"eval seed {res['eval_seed']}, horizon {res['max_episode_steps']})")
+    which = "held-out episodes, eval seed " + str(res["eval_seed"]) if a.seeds == "heldout" else "train demos' seeds"
+    print(f"({res['task']}, {res['checkpoint']} (iteration {res['iteration']}), {res['episodes']} {which}, "
+          f"horizon {res['max_episode_steps']})")
     if a.out:
         a.out.write_text(json.dumps(res, indent=1))
     return 0

@@ -68,6 +68,12 @@ class OnlineObservations:
         table = pq.read_table(self.root / INDEX_NAME, columns=["seed"])
         return {int(s) for s in table.column("seed").to_pylist() if s is not None}
 
+    def split_seeds(self, split: str) -> list[int]:
+        """Episode seeds of a split's trajectories, in trajectory order (a demo's own start, to play a policy from)."""
+        rows = pq.read_table(self.root / INDEX_NAME, columns=["trajectory", "split", "seed"]).to_pylist()
+        return [int(r["seed"]) for r in sorted(rows, key=lambda r: r["trajectory"])
+                if r["split"] == split and r["seed"] is not None]
+
     def eval_seeds(self, n: int, base: int = 0) -> list[int]:
         """n episode seeds from `base`, skipping any seed a dataset trajectory started from."""
         taken, out, i = self.dataset_seeds, [], 0

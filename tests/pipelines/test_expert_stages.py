@@ -34,6 +34,15 @@ def test_stage_flags_of_the_shipped_expert_on_the_episodes_of_its_evaluation(tmp
     # PickCube's success is the cube placed at the goal with the robot static: never without them
     assert ever["success"] <= min(ever["is_obj_placed"], ever["is_robot_static"], ever["is_grasped"] + 1e-9)
     assert "is_grasped" in r.stdout and "3 held-out episodes" in r.stdout
+    # --seeds train: the shipped expert's own demos' starts (its dataset's train split, in trajectory order)
+    import pyarrow.parquet as pq
+
+    r = stages(EXPERT, "--episodes", "2", "--seeds", "train", "--out", out)
+    assert r.returncode == 0, r.stderr
+    rows = sorted(pq.read_table(EXPERT / "dataset" / "index.parquet").to_pylist(), key=lambda r: r["trajectory"])
+    res = json.loads(out.read_text())
+    assert res["seeds"] == [r["seed"] for r in rows if r["split"] == "train"][:2] and res["seeds_from"] == "train"
+    assert not set(res["seeds"]) & set(ev["seeds"]) and "2 train demos' seeds" in r.stdout
 
 
 def test_bad_runs_are_one_line(tmp_path):

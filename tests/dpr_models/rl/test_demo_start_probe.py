@@ -35,6 +35,18 @@ def test_starts_are_the_demos_states_k_steps_before_their_success_and_bad_runs_a
     for x, steps in zip(rows, (1, k, k + 1)):
         assert x["succeeded"] == x["demos"] and all(steps - 2 <= t <= steps for t in x["steps_taken"])
     assert rows[0]["steps_taken"] == [1] * len(lengths)
+    # the fit of the policy's mean action to the demos', per action dim, on every demo transition
+    import torch
+
+    from dpr_models.rl.expert import load_state_policy
+
+    fit = json.loads(out.read_text())["fit"]
+    policy, _ = load_state_policy(dapg_run / "checkpoints" / "000000")
+    with torch.no_grad():
+        want = ((policy.act(d.obs) - d.actions) ** 2).mean(0).sqrt()
+    assert [f["dim"] for f in fit] == list(range(d.actions.shape[1])) and len(fit) == 7
+    np.testing.assert_allclose([f["rmse"] for f in fit], want.numpy(), rtol=1e-4)
+    assert all(f["r2"] is None or f["r2"] <= 1 for f in fit) and "R²" in r.stdout
     main = _module().main  # in-process from here on (each process start imports torch and ManiSkill)
     assert main([str(dapg_run), "--checkpoint", "last", "--offsets", "1", "--steps", "3", "--demos", "2"]) == 0
     assert "of 2" in capsys.readouterr().out
