@@ -53,8 +53,8 @@ class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
             return super().forward(x)
         C = x.shape[1]
         dims = [0, *range(2, x.dim())]
-        xf = x.float()
-        n = torch.tensor([x.numel() / C], device=x.device, dtype=torch.float32)
+        xf = x.float() if x.dtype in (torch.float16, torch.bfloat16) else x  # statistics in float32 at least
+        n = torch.tensor([x.numel() / C], device=x.device, dtype=xf.dtype)
         stats = _AllReduceSum.apply(torch.cat([xf.sum(dims), (xf * xf).sum(dims), n]))
         total = stats[2 * C]
         mean = stats[:C] / total

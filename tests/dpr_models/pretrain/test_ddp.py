@@ -32,6 +32,9 @@ def global_batch():
     }
 
 mode, out = sys.argv[1], Path(sys.argv[2])
+# float64: a 4-sample BatchNorm amplifies float32 rounding (which differs with the batch split and the CPU's
+# kernels) to 1e-3 in the weights after one step; in float64 the two agree to 1e-14, a wrong reduction would not
+torch.set_default_dtype(torch.float64)
 cfg = PretrainConfig(data=Path("."), out=out, method="dpr", bf16=False)
 torch.manual_seed(0)
 model = PretrainModel("dpr", hidden=64)
@@ -70,7 +73,7 @@ def test_ddp_step_equals_single_process_step(tmp_path):
         if k == "loss":
             continue  # rank 0's share of the loss vs the whole batch's: compared through the parameters
         if a[k].dtype.is_floating_point:
-            torch.testing.assert_close(b[k], a[k], rtol=1e-4, atol=1e-5, msg=k)
+            torch.testing.assert_close(b[k], a[k], rtol=1e-9, atol=1e-11, msg=k)
         else:
             assert torch.equal(a[k], b[k]), k
 
