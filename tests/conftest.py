@@ -159,6 +159,19 @@ def pickcube(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def dart_pickcube(tmp_path_factory):
+    """2 state-only PickCube-v1 trajectories stepped with --action-noise 0.05 --action-noise-rho 0.7 (DART):
+    (task folder, manifest, the config's options)."""
+    from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
+    from dpr_data.shards.manifest import read_manifest
+
+    opts = dict(task="PickCube-v1", num_trajectories=2, workers=1, cameras=False, progress=False)
+    out = built_once(tmp_path_factory, "dart", lambda d: collect_demos(CollectDemosConfig(
+        out=d, **opts, action_noise=0.05, action_noise_rho=0.7)))
+    return out / "PickCube-v1", read_manifest(out / "PickCube-v1"), {**opts, "out": str(out)}
+
+
+@pytest.fixture(scope="session")
 def ray_local():
     """A local 2-CPU Ray for the tests of the Ray engine (the builders use it as the caller's session)."""
     import logging

@@ -17,7 +17,7 @@ from huggingface_hub import DatasetCard
 
 from ..errors import CardError, DprDataError
 from ..shards.inspect import human_size
-from ..shards.manifest import Manifest, read_manifest
+from ..shards.manifest import Manifest, read_manifest, state_only
 from ..shards.preview import write_preview
 from .describe import (
     SCANNET_KIND,
@@ -57,9 +57,6 @@ def _wds_urls(split: dict) -> str:
     return pattern.replace("*", "000000") if n == 1 else pattern.replace("*", f"{{000000..{n - 1:06d}}}")
 
 
-def has_images(m: Manifest) -> bool:
-    """Whether the build's samples hold images (a state-only demos build, collect-demos --no-cameras, has none)."""
-    return m.kind == SCANNET_KIND or bool((m.model_extra or {}).get("cameras"))
 
 
 def template_context(out: Path, m: Manifest, features, sample_key: str | None, preview: str) -> dict:
@@ -75,7 +72,7 @@ def template_context(out: Path, m: Manifest, features, sample_key: str | None, p
                                    for k, v in m.config.items()}, indent=1, sort_keys=True),
         "splits": splits, "shards": shard_table(m), "files": file_checksums(out),
         "features": features, "sample_key": sample_key, "wds_urls": _wds_urls(splits[0]),
-        "preview": preview if has_images(m) else None, "size": human_size, "vec": _vec,
+        "preview": None if state_only(m) else preview, "size": human_size, "vec": _vec,
     }
     if m.kind == SCANNET_KIND:
         ctx["scannet"] = scannet_stats(out, m)
@@ -87,12 +84,13 @@ def template_context(out: Path, m: Manifest, features, sample_key: str | None, p
     return ctx
 
 
-def build_card(out: str | os.PathLike, preview: str = PREVIEW_NAME, pretty_name: str | None = None) -> DatasetCard:
+def build_card(out: str | os.PathLike, preview: str = PREVIEW_NAME, pretty_name: str | None = None,
+               manifest: Manifest | None = None) -> DatasetCard:
     """The card of the build in OUT (nothing is written). `preview` is the sample grid's path as the card
-    links it (relative to the card)."""
+    links it (relative to the card); `manifest`: OUT's, where the caller has read it already."""
     out = Path(out)
     try:
-        m = read_manifest(out)
+        m = manifest if manifest is not None else read_manifest(out)
         key, features = sample_features(out, m)
         data = card_data(m, features, pretty_name)
         ctx = template_context(out, m, features, key, preview)
@@ -111,10 +109,14 @@ def write_card(out: str | os.PathLike, dest: str | os.PathLike | None = None, sa
     dest = Path(dest) if dest is not None else out
     if not out.is_dir():
         raise CardError(f"{out}: not a folder")
-    card = build_card(out, PREVIEW_NAME, pretty_name)
+    try:
+        m = read_manifest(out)
+    except DprDataError as e:
+        raise CardError(f"{out}: cannot describe the build: {e}") from None
+    card = build_card(out, PREVIEW_NAME, pretty_name, m)
     dest.mkdir(parents=True, exist_ok=True)
     tmp_png = dest / f".{PREVIEW_NAME}.tmp.png"  # cv2 picks the encoder by the suffix
-    grid = has_images(read_manifest(out))
+    grid = not state_only(m)
     if grid:
         try:
             write_preview(out, tmp_png, samples=samples)

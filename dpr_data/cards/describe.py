@@ -39,6 +39,8 @@ MEMBER_DOCS = {
     DEMOS_KIND: {
         "proprio.npy": "flat proprioception; named groups in the manifest's proprio_groups",
         "action.npy": "the expert's action in the control mode below",
+        "executed_action.npy": "the action the env stepped: the expert's plus the build's action noise (DART-style "
+                               "demos; replay with these)",
         "goal.npy": "goal position (world frame, metres) where the task has one",
         "json": "trajectory, step, and the episode's bookkeeping",
     },
@@ -273,7 +275,7 @@ def demos_stats(out: Path, m: Manifest) -> dict:
         "max_episode_steps": extra.get("max_episode_steps"), "attempts": extra.get("attempts"),
         "trajectories": extra.get("trajectories"), "successes": extra.get("successes"),
         "success_rate": extra.get("success_rate"), "planner_success_rate": extra.get("planner_success_rate"),
-        "action_dim": extra.get("action_dim"), "proprio_groups": extra.get("proprio_groups", []),
+        "action_noise": extra.get("action_noise"), "action_dim": extra.get("action_dim"), "proprio_groups": extra.get("proprio_groups", []),
         "stats_split": stats.get("split"), "stats_samples": stats.get("num_samples"),
         "action": action_rows, "proprio": proprio_rows, "per_split": per_split,
     }

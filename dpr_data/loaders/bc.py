@@ -26,6 +26,7 @@ import torch
 
 from ..errors import DprDataError
 from ..shards.decode import DecodeError, decode_member
+from ..shards.manifest import STATE_ONLY, state_only
 from .pretrain import MEAN, STD
 from .root import ShardRoot
 from .stream import ShardLoader
@@ -42,8 +43,8 @@ def _ms(d: dict) -> tuple[np.ndarray, np.ndarray]:
 
 def check_has_images(manifest_extra: dict, root) -> None:
     """A BC policy reads the camera views: a state-only demos build (collect-demos --no-cameras) has none."""
-    if not manifest_extra.get("cameras"):
-        raise DprDataError(f"{root}: a state-only demos build (collect-demos --no-cameras): no camera images for a BC "
+    if state_only(manifest_extra):
+        raise DprDataError(f"{root}: {STATE_ONLY}: no camera images for a BC "
                            "policy (collect the demos with their cameras; state experts train on it with dpr-train dapg)")
 
 

@@ -29,6 +29,12 @@ class DemoTrajectory:
     seed: int | None
     actions: np.ndarray  # (T, a) float32, in the demos' control mode
     success: bool
+    executed: np.ndarray | None = None  # (T, a) what the env stepped, in a build with --action-noise (else: actions)
+
+    @property
+    def stepped(self) -> np.ndarray:
+        """The actions to replay the trajectory with: those the recording env stepped."""
+        return self.actions if self.executed is None else self.executed
 
 
 @dataclass(frozen=True)
@@ -71,6 +77,7 @@ def demo_trajectories(path: str | os.PathLike, split: str = "train") -> DemoTraj
     root = ShardRoot(path)
     manifest = _demos_manifest(root, split)
     steps: dict[int, dict[int, np.ndarray]] = {}
+    executed: dict[int, dict[int, np.ndarray]] = {}
     meta: dict[int, tuple[int | None, bool]] = {}
     for shard in manifest.splits[split].shards:
         try:
@@ -79,6 +86,9 @@ def demo_trajectories(path: str | os.PathLike, split: str = "train") -> DemoTraj
                 action = np.asarray(decode_member("npy", members["action.npy"]), np.float32).reshape(-1)
                 t, s = int(info["trajectory"]), int(info["step"])
                 steps.setdefault(t, {})[s] = action
+                if "executed_action.npy" in members:
+                    executed.setdefault(t, {})[s] = np.asarray(decode_member("npy", members["executed_action.npy"]),
+                                                               np.float32).reshape(-1)
                 seed = info.get("seed")
                 meta[t] = (None if seed is None else int(seed), bool(meta.get(t, (None, False))[1] or info.get("success")))
         except (KeyError, DecodeError, ValueError, OSError) as e:
@@ -88,5 +98,10 @@ def demo_trajectories(path: str | os.PathLike, split: str = "train") -> DemoTraj
         order = sorted(steps[t])
         if order != list(range(len(order))):
             raise DprDataError(f"{root}: trajectory {t} of split {split!r} has gaps in its steps")
-        trajs.append(DemoTrajectory(t, meta[t][0], np.stack([steps[t][s] for s in order]), meta[t][1]))
+        ran = None
+        if t in executed:
+            if sorted(executed[t]) != order:
+                raise DprDataError(f"{root}: trajectory {t} of split {split!r} has executed actions for only some steps")
+            ran = np.stack([executed[t][s] for s in order])
+        trajs.append(DemoTrajectory(t, meta[t][0], np.stack([steps[t][s] for s in order]), meta[t][1], ran))
     return DemoTrajectories(**{**vars(demo_info(path, split)), "trajectories": trajs})

@@ -59,7 +59,7 @@ def _build_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None
 
         torch.set_num_threads(1)  # one env process per core: the policy must not take the others
         from .experts.policy import load_expert
-        from .rollout import GOALS, ROBOT, StepRecorder, recording_obs
+        from .rollout import GOALS, ROBOT, ActionNoise, StepRecorder, recording_obs
         from .runtime import check_action_size, make_env
 
         env = make_env(cfg.task, robot_uids=ROBOT, max_episode_steps=cfg.max_episode_steps, control_mode=cfg.control_mode,
@@ -67,13 +67,14 @@ def _build_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None
         expert = load_expert(cfg.policy_path, cfg.expert_name)
         if getattr(expert, "action_dim", None) is not None:
             check_action_size(env, expert.action_dim, f"--expert {cfg.expert}")
-        _ENVS = (expert, StepRecorder(env, GOALS.get(cfg.task)))
+        _ENVS = (expert, StepRecorder(env, GOALS.get(cfg.task), ActionNoise(cfg.action_noise, cfg.action_noise_rho)))
         return
     from .experts.motion_planning import ActionRecorder
-    from .rollout import RenderEnvs
+    from .rollout import ActionNoise, RenderEnvs
 
     _ENVS = RenderEnvs.create(cfg.task, cfg.control_mode, cfg.image_size, cfg.depth, cfg.max_episode_steps,
-                              wrap_joint=ActionRecorder, shader=cfg.shader, cameras=cfg.cameras)
+                              wrap_joint=ActionRecorder, shader=cfg.shader, cameras=cfg.cameras,
+                              noise=ActionNoise(cfg.action_noise, cfg.action_noise_rho))
 
 
 def _attempt(cfg: CollectDemosConfig, staging: Path, k: int) -> dict:
@@ -203,6 +204,7 @@ def _collect(cfg: CollectDemosConfig) -> Manifest:
         expert=cfg.expert, attempts=len(considered), trajectories=N, successes=N,
         success_rate=N / len(considered), planner_success_rate=sum(r["planner_success"] for r in considered) / len(considered),
         source=f"ManiSkill {_maniskill_version()} {cfg.expert}",
+        **({"action_noise": {"std": cfg.action_noise, "rho": cfg.action_noise_rho}} if cfg.action_noise else {}),
     )
     manifest = write_task_output(out, cfg.task, staged, cfg.seed, cfg.shard_max_samples, cfg.shard_max_bytes, manifest)
     shutil.rmtree(staging, ignore_errors=True)

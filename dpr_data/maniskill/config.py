@@ -81,6 +81,13 @@ class CollectDemosConfig(DemosOutput):
     """Seeds the attempts' episode seeds and the 8/1/1 split."""
     max_attempts: int = 0
     """Give up after this many attempts (0: 2 * N + 10 for the planner, 3 * N for a saved policy)."""
+    action_noise: float = 0.0
+    """DART-style demos that show corrections: the recording env steps the expert's arm action plus Gaussian noise of
+    this std (in the control mode's normalised units, [-1, 1]); each sample's action.npy keeps the expert's own action
+    (the correction from the state the noise led to), executed_action.npy what was stepped. 0: no noise."""
+    action_noise_rho: float = 0.0
+    """Correlation of the noise from one step to the next (AR(1) with stationary std --action-noise: 0 white, 0.8 a
+    drift over about 5 steps, as a policy's errors are)."""
 
     VOLATILE = (*DemosOutput.VOLATILE, "max_attempts")
 
@@ -95,9 +102,16 @@ class CollectDemosConfig(DemosOutput):
         self._check_positive("num_trajectories", "image_size", "max_episode_steps")
         if self.depth and not self.cameras:
             raise ConfigError("--depth needs the cameras: drop --no-cameras")
+        if not 0 <= self.action_noise <= 1:
+            raise ConfigError(f"--action-noise must be in [0, 1] (a std in normalised action units), got {self.action_noise}")
+        if not 0 <= self.action_noise_rho < 1:
+            raise ConfigError(f"--action-noise-rho must be in [0, 1), got {self.action_noise_rho}")
 
     def output_config(self) -> dict:
         d = super().output_config()
+        if not d["action_noise"]:  # a noiseless build is identified as before the options existed
+            d.pop("action_noise")
+            d.pop("action_noise_rho")
         if d["cameras"]:  # a build with cameras is identified as before the option existed
             d.pop("cameras")
         else:  # nothing is rendered: the camera options change nothing written

@@ -28,6 +28,15 @@ def to_numpy(x):
     return a[0] if a.ndim >= 1 and a.shape[0] == 1 else a
 
 
+def torch_like(a: np.ndarray, like):
+    """`a` as the kind of action `like` was (a batched torch tensor on its device, or numpy)."""
+    if hasattr(like, "cpu"):
+        import torch
+
+        return torch.as_tensor(a, device=like.device, dtype=like.dtype).reshape(like.shape)
+    return a.reshape(np.shape(like))
+
+
 def _goal_stack_cube(env) -> np.ndarray:
     # StackCube's goal: where cube A must rest, on top of cube B (ManiSkill's success test uses this).
     half = float(np.asarray(to_numpy(env.cube_half_size)).reshape(-1)[0])  # a CUDA tensor on the GPU backend
@@ -37,12 +46,37 @@ def _goal_stack_cube(env) -> np.ndarray:
 GOALS: dict[str, Callable] = {"StackCube-v1": _goal_stack_cube}
 
 
-class StepRecorder(gym.Wrapper):
-    """Keeps every observation (numpy), action, reward, success and done, and the task goal at each step."""
+@dataclass(frozen=True)
+class ActionNoise:
+    """DART-style noise on the arm's part of each action: AR(1) Gaussian, stationary std `std`, step-to-step
+    correlation `rho`, in normalised action units; the stepped action is clipped to [-1, 1]. Seeded by the episode
+    seed, so a trajectory depends on its seed alone."""
 
-    def __init__(self, env, goal_fn: Callable | None = None):
+    std: float
+    rho: float = 0.0
+
+    def generator(self, seed: int | None) -> np.random.Generator:
+        return np.random.default_rng([0xDA27, 0 if seed is None else seed])
+
+
+def arm_slice(env) -> slice:
+    """Where the arm's dims are in the env's action (ManiSkill's combined controller), all of it if it names none."""
+    mapping = getattr(env.unwrapped.agent.controller, "action_mapping", {})
+    if "arm" in mapping:
+        return slice(*mapping["arm"])
+    return slice(None)
+
+
+class StepRecorder(gym.Wrapper):
+    """Keeps every observation (numpy), action, reward, success and done, and the task goal at each step.
+
+    With `noise`, each step's action is perturbed before the env steps it (the recorded action stays the one asked
+    for; `executed` keeps what was stepped)."""
+
+    def __init__(self, env, goal_fn: Callable | None = None, noise: ActionNoise | None = None):
         super().__init__(env)
         self.goal_fn = goal_fn
+        self.noise = noise if noise is not None and noise.std > 0 else None
 
     def _goal(self):
         return None if self.goal_fn is None else self.goal_fn(self.env.unwrapped)
@@ -50,11 +84,27 @@ class StepRecorder(gym.Wrapper):
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
         self.obs, self.goals, self.actions, self.rewards, self.success, self.done = [to_numpy(obs)], [self._goal()], [], [], [], []
+        self.executed: list[np.ndarray] = []
+        if self.noise is not None:
+            self._rng, self._eps, self._arm = self.noise.generator(kwargs.get("seed")), None, arm_slice(self.env)
         return obs, info
 
+    def _perturb(self, action: np.ndarray) -> np.ndarray:
+        n = self.noise
+        fresh = self._rng.normal(0.0, n.std, size=action[self._arm].shape)
+        self._eps = fresh if self._eps is None else n.rho * self._eps + np.sqrt(1 - n.rho ** 2) * fresh
+        out = action.copy()
+        out[self._arm] = np.clip(out[self._arm] + self._eps, -1.0, 1.0)
+        return out.astype(np.float32)
+
     def step(self, action):
+        asked = to_numpy(action).astype(np.float32).reshape(-1)
+        if self.noise is not None:
+            stepped = self._perturb(asked)
+            self.executed.append(stepped)
+            action = torch_like(stepped, action)
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self.actions.append(to_numpy(action).astype(np.float32).reshape(-1))
+        self.actions.append(asked)
         self.obs.append(to_numpy(obs))
         self.goals.append(self._goal())
         self.rewards.append(float(to_numpy(reward)))
@@ -75,7 +125,8 @@ class StepRecorder(gym.Wrapper):
         done[-1] = True
         return Trajectory(task=task, seed=seed, images=rgb, depths=dep, proprio=groups, goal=groups["goal_pos"],
                           actions=np.stack(self.actions), rewards=np.array(self.rewards, np.float32),
-                          success=np.array(self.success), done=done, source=source)
+                          success=np.array(self.success), done=done, source=source,
+                          executed_actions=np.stack(self.executed) if self.executed else None)
 
 
 def recording_obs(image_size: int, depth: bool, shader: str, cameras: bool = True) -> dict:
@@ -99,11 +150,12 @@ class RenderEnvs:
 
     @classmethod
     def create(cls, task: str, control_mode: str, image_size: int, depth: bool, max_episode_steps: int,
-               wrap_joint: Callable = lambda e: e, shader: str = "minimal", cameras: bool = True) -> RenderEnvs:
+               wrap_joint: Callable = lambda e: e, shader: str = "minimal", cameras: bool = True,
+               noise: ActionNoise | None = None) -> RenderEnvs:
         common = dict(robot_uids=ROBOT, max_episode_steps=max_episode_steps)
         joint = wrap_joint(make_env(task, obs_mode="none", control_mode="pd_joint_pos", **common))
         rec = make_env(task, control_mode=control_mode, **recording_obs(image_size, depth, shader, cameras), **common)
-        return cls(task, joint, StepRecorder(rec, GOALS.get(task)), control_mode, depth)
+        return cls(task, joint, StepRecorder(rec, GOALS.get(task), noise), control_mode, depth)
 
     def render_joint_actions(self, joint_actions: np.ndarray, seed: int, source: str) -> Trajectory:
         """Replay pd_joint_pos actions from `seed` in the recording env, converted to its control mode.

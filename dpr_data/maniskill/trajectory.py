@@ -2,7 +2,8 @@
 
 Members: `<cam>.png` (lossless RGB) for each camera, `<cam>.depth.png` (uint16 mm) when depth was asked
 for, `proprio.npy` (float32, flat: see the manifest's proprio_groups), `action.npy`, `goal.npy` (float32),
-`json` (task, trajectory, step, seed, reward, success, done).
+`json` (task, trajectory, step, seed, reward, success, done); `executed_action.npy` where the build stepped noisy
+actions (collect-demos --action-noise: `action.npy` is then the expert's own action, this one what the env ran).
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ class Trajectory:
     done: np.ndarray  # (T,) bool
     source: str = ""
     depths: dict[str, np.ndarray] = field(default_factory=dict)  # cam -> (T, H, W) uint16 mm
+    executed_actions: np.ndarray | None = None  # (T, a) what the env stepped, where noise was added to `actions`
 
     def __post_init__(self) -> None:
         T = len(self.actions)
@@ -55,6 +57,10 @@ class Trajectory:
             if len(a) != T:
                 raise SourceError(f"{where}: {name} has {len(a)} steps, actions have {T}")
         check_finite_actions(self.actions, where)
+        if self.executed_actions is not None:
+            if self.executed_actions.shape != self.actions.shape:
+                raise SourceError(f"{where}: executed actions are {self.executed_actions.shape}, actions {self.actions.shape}")
+            check_finite_actions(self.executed_actions, where)
 
     @property
     def length(self) -> int:
@@ -78,6 +84,8 @@ class Trajectory:
                     members[f"{cam}.depth.png"] = _png(self.depths[cam][t])
             members["proprio.npy"] = _npy(flat[t])
             members["action.npy"] = _npy(self.actions[t])
+            if self.executed_actions is not None:
+                members["executed_action.npy"] = _npy(self.executed_actions[t])
             members["goal.npy"] = _npy(self.goal[t])
             reward = float(self.rewards[t])
             members["json"] = json.dumps({

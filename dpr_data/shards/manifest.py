@@ -76,6 +76,17 @@ class Manifest(BaseModel):
         )
 
 
+STATE_ONLY = "a state-only demos build (collect-demos --no-cameras)"
+
+
+def state_only(extra: dict | Manifest) -> bool:
+    """Whether a build (its manifest, or the manifest's extra fields) is a demos build without camera images: its
+    manifest names its cameras, and there are none (a ScanNet build names none and holds images)."""
+    if isinstance(extra, Manifest):
+        extra = extra.model_extra or {}
+    return "cameras" in extra and not extra["cameras"]
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
     """Write JSON to a hidden temporary file, fsync it, then rename it over `path`."""
     tmp = path.with_name(f".{path.name}.tmp")

@@ -10,7 +10,7 @@ import numpy as np
 
 from ..errors import ShardError
 from ..shards.decode import decode_member
-from .manifest import read_manifest
+from .manifest import STATE_ONLY, read_manifest, state_only
 from .writer import iter_tar_samples
 
 DEPTH_RANGE_MM = (300, 5000)
@@ -30,6 +30,8 @@ def write_preview(out: str | os.PathLike, path: str | os.PathLike, samples: int 
     """Write a PNG of up to `samples` samples (spread over the splits), one row each, key written on it."""
     out, path = Path(out), Path(path)
     m = read_manifest(out)
+    if state_only(m):  # no shard to scan
+        raise ShardError(f"{out}: {STATE_ONLY}: no images to preview")
     shards = [out / s.path for rec in m.splits.values() for s in rec.shards[:1]]
     per_shard = max(1, -(-samples // max(1, len(shards))))
     rows = []
@@ -46,9 +48,6 @@ def write_preview(out: str | os.PathLike, path: str | os.PathLike, samples: int 
             cv2.putText(row, key, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
             rows.append(row)
     if not rows:
-        extra = (read_manifest(out).model_extra or {}) if (Path(out) / "manifest.json").is_file() else {}
-        if extra.get("cameras") == []:
-            raise ShardError(f"{out}: a state-only demos build (collect-demos --no-cameras): no images to preview")
         raise ShardError(f"{out}: no image samples to preview")
     width = max(r.shape[1] for r in rows)
     sheet = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)

@@ -1,5 +1,6 @@
 """Demo transitions for the expert: each train trajectory of a demos folder replayed from its seed in a state env
-(the shards hold images and proprioception, not the simulator's state), in the demos' own control mode.
+(the shards hold images and proprioception, not the simulator's state), in the demos' own control mode. A build
+with --action-noise is replayed with the actions its env stepped; its transitions keep the expert's own actions.
 
 A replay that does not succeed is left out (its states are not the demo's); the count is reported. Each
 transition keeps the simulator's state before its action as well (where `--demo-resets` starts episodes). The result
@@ -38,6 +39,14 @@ class DemoTransitions:
     first: torch.Tensor | None = None   # (J,) int64: each demo's first transition (None in a cache replayed before
                                         # --demo-until existed: each demo then ends at its only success)
     until: str = "success"              # replayed to each demo's first success, or to its last (end)
+    stepped: torch.Tensor | None = None  # (M, a) the actions the env stepped where they are not `actions` (a build
+                                         # with --action-noise: `actions` are the expert's labels)
+
+    def transitions(self, field: str) -> torch.Tensor:
+        """A field of the (obs, action, reward, next_obs) transitions as they happened: the stepped actions."""
+        if field == "actions" and self.stepped is not None:
+            return self.stepped
+        return getattr(self, field)
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -63,7 +72,7 @@ class DemoTransitions:
     def save(self, path: Path) -> None:
         tmp = path.with_name(f".{path.name}.tmp")
         t = {k: getattr(self, k).contiguous() for k in ("obs", "actions", "rewards", "next_obs", "terminated", "states",
-                                                        "first") if getattr(self, k) is not None}
+                                                        "first", "stepped") if getattr(self, k) is not None}
         meta = {"trajectories": str(self.trajectories), "replayed": str(self.replayed), "until": self.until}
         save_file(t, str(tmp), metadata=meta)
         tmp.replace(path)
@@ -114,24 +123,25 @@ def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = Tru
         raise DataError(f"{demos}: no train trajectory records its episode seed (nothing to replay)")
     longest = max(len(t.actions) for t in trajs)
     env = make_state_env(task, control_mode, longest + 1, d.robot)
-    cols: dict[str, list] = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminated", "states")}
+    cols: dict[str, list] = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminated", "states", "stepped")}
     ok, first = 0, []
     try:
         for t in tqdm(trajs, desc=f"replay {task} demos", unit="traj", disable=not progress, dynamic_ncols=True):
-            if not np.isfinite(t.actions).all():
-                step = int(np.flatnonzero(~np.isfinite(t.actions).all(1))[0])
-                raise DataError(f"{demos}: trajectory {t.trajectory} has a non-finite action at step {step}")
+            for a in (t.actions, t.stepped):
+                if not np.isfinite(a).all():
+                    step = int(np.flatnonzero(~np.isfinite(a).all(1))[0])
+                    raise DataError(f"{demos}: trajectory {t.trajectory} has a non-finite action at step {step}")
             env.reset(seed=t.seed, options={"reconfigure": True})  # as collect-demos rebuilt its scene
             obs = state_obs(env)[0]
             rows = {k: [] for k in cols}
             succeeded = False
-            for a in t.actions:
+            for a, ran in zip(t.actions, t.stepped):  # a DART build: it stepped `ran`; `a` is the expert's label
                 rows["states"].append(env.unwrapped.get_state()[0].cpu().numpy())
-                nxt, r, term, _, info = env.step(torch.from_numpy(np.clip(a, -1, 1))[None])
+                nxt, r, term, _, info = env.step(torch.from_numpy(np.clip(ran, -1, 1))[None])
                 nxt = nxt.cpu().numpy()[0]
                 s = bool(np.asarray(info["success"].cpu()).reshape(-1)[0])
                 for k, v in (("obs", obs), ("actions", np.clip(a, -1, 1)), ("rewards", float(r.cpu().reshape(-1)[0])),
-                             ("next_obs", nxt), ("terminated", s)):
+                             ("next_obs", nxt), ("terminated", s), ("stepped", np.clip(ran, -1, 1))):
                     rows[k].append(v)
                 obs = nxt
                 succeeded |= s
@@ -157,7 +167,8 @@ def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = Tru
         next_obs=torch.from_numpy(np.stack(cols["next_obs"]).astype(np.float32)),
         terminated=torch.tensor(cols["terminated"], dtype=torch.bool), trajectories=ok, replayed=len(trajs),
         states=torch.from_numpy(np.stack(cols["states"]).astype(np.float32)), first=torch.tensor(first, dtype=torch.int64),
-        until=until)
+        until=until, stepped=(torch.from_numpy(np.stack(cols["stepped"]).astype(np.float32))
+                              if any(t.executed is not None for t in trajs) else None))
     for k in ("obs", "next_obs", "states"):
         bad = ~torch.isfinite(getattr(out, k)).all(1)
         if bad.any():

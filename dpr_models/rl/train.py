@@ -393,9 +393,9 @@ def train(cfg: RLConfig) -> dict:
                         demo_b = None
                         if half or w > 0:
                             j = torch.randint(len(demos), (max(half, cfg.batch_size // 2),), generator=gen)
-                            demo_b = {f: getattr(demos, f)[j] for f in FIELDS}
-                        if half:
-                            b = {f: torch.cat([b[f], demo_b[f][:half]]) for f in FIELDS}
+                            demo_b = {f: getattr(demos, f)[j] for f in FIELDS}  # the BC term: the expert's actions
+                        if half:  # the critic's half: the transitions as they happened (DART demos: stepped actions)
+                            b = {f: torch.cat([b[f], demos.transitions(f)[j[:half]]]) for f in FIELDS}
                         for key, v in learner.sac.update(b, demo_b, w).items():
                             sums[key] = sums.get(key, 0.0) + v
                         n_upd += 1

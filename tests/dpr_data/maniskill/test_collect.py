@@ -179,6 +179,48 @@ def test_no_cameras_writes_the_same_steps_without_images_and_bc_refuses_it(pickc
         CollectDemosConfig(task="PickCube-v1", out=str(tmp_path), depth=True, cameras=False)
 
 
+def test_action_noise_steps_perturbed_actions_and_records_the_experts_corrections(dart_pickcube):
+    """--action-noise (DART): the env steps the planner's action plus AR(1) noise on the arm's dims; action.npy keeps
+    the planner's own action, which then corrects the drift the noise made; executed_action.npy replays the episode
+    (the recorded proprioception, step by step, and the success); the build's identity and manifest name the noise."""
+    from dpr_data.errors import ConfigError, OutputError
+    from dpr_data.loaders import demo_trajectories
+    from dpr_data.maniskill.rollout import ROBOT
+    from dpr_data.maniskill.runtime import make_env
+
+    task_dir, m, cfg = dart_pickcube
+    assert verify(task_dir).ok and m.model_extra["action_noise"] == {"std": 0.05, "rho": 0.7}
+    assert m.config["action_noise"] == 0.05 and m.config["action_noise_rho"] == 0.7
+    got = task_samples(task_dir)
+    env = make_env("PickCube-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose", robot_uids=ROBOT,
+                   max_episode_steps=m.max_episode_steps)
+    joints = next(slice(g["start"], g["stop"]) for g in m.proprio_groups if g["name"] == "joint_pos")
+    noise, correction = [], []
+    for t in demo_trajectories(task_dir, "train").trajectories + demo_trajectories(task_dir, "val").trajectories + \
+            demo_trajectories(task_dir, "test").trajectories:
+        assert t.executed is not None and t.executed.shape == t.actions.shape
+        diff = t.executed - t.actions
+        assert np.abs(diff[:, :6]).mean() > 0.01 and (diff[:, 6] == 0).all()  # the arm's dims only, never the gripper
+        env.reset(seed=t.seed, options={"reconfigure": True})
+        for k, a in enumerate(t.stepped):
+            s = got[f"{t.trajectory:06d}/{k:04d}"]
+            want = decode_member("npy", s["proprio.npy"])
+            qpos = env.unwrapped.agent.robot.get_qpos().numpy()[0]
+            np.testing.assert_array_equal(want[joints], qpos[:7], err_msg=f"step {k}")  # the states it recorded
+            _, _, _, _, info = env.step(a)
+        assert bool(info["success"]) == t.success is True
+        noise.append(diff[:-1, :3].ravel())  # the push the noise gave at step k ...
+        correction.append((t.actions[1:, :3] - t.actions[:-1, :3]).ravel())  # ... and how the next label changed
+    env.close()
+    assert np.corrcoef(np.concatenate(noise), np.concatenate(correction))[0, 1] < -0.2  # the labels pull back
+    with pytest.raises(OutputError, match="action_noise"):  # without noise: another build (the fixture's untouched)
+        collect_demos(CollectDemosConfig(**cfg))
+    assert verify(task_dir).ok
+    for bad in (dict(action_noise=-0.1), dict(action_noise=2.0), dict(action_noise_rho=1.0)):
+        with pytest.raises(ConfigError, match="--action-noise"):
+            CollectDemosConfig(**cfg, **bad)
+
+
 @pytest.mark.slow  # 80 s; the same worker_pool's Ctrl-C is tested in make test by build-scannet's and engines/test_local.py
 def test_ctrl_c_mid_collection_is_one_line_and_a_rerun_resumes_to_the_same_bytes(pickcube, tmp_path):
     """Ctrl-C while collecting with 2 workers: one line, every worker ended; resumed with 1 worker, the output is

@@ -38,6 +38,27 @@ def test_replayed_demos_are_real_states_of_successful_trajectories(dapg_run, ms3
     assert float(demos.obs.std(0).max()) > 0.01  # the arm and the cube move
 
 
+def test_dart_demos_replay_with_their_stepped_actions_and_keep_the_experts_labels(dart_pickcube, tmp_path):
+    """A build with --action-noise replays with what its env stepped (every replay succeeds); the transitions' actions
+    (the BC term's targets) are the expert's, the critic's (transitions("actions")) the stepped ones."""
+    from dpr_data.loaders import demo_trajectories
+    from dpr_models.rl.demos import DemoTransitions, replay_demos
+
+    task_dir, _, _ = dart_pickcube
+    d = replay_demos(task_dir, "PickCube-v1", "pd_ee_delta_pose", progress=False)
+    d.save(tmp_path / "d.safetensors")
+    d = DemoTransitions.load(tmp_path / "d.safetensors")
+    train = demo_trajectories(task_dir, "train").trajectories
+    assert d.trajectories == d.replayed == len(train) and d.stepped is not None
+    first = np.append(d.first_steps(), len(d))
+    labels = np.concatenate([t.actions[:b - a] for t, a, b in zip(train, first, first[1:])])
+    stepped = np.concatenate([t.executed[:b - a] for t, a, b in zip(train, first, first[1:])])
+    np.testing.assert_array_equal(d.actions.numpy(), np.clip(labels, -1, 1))
+    np.testing.assert_array_equal(d.transitions("actions").numpy(), np.clip(stepped, -1, 1))
+    assert np.abs(d.actions.numpy() - d.transitions("actions").numpy()).mean() > 0.01
+    assert d.transitions("obs") is d.obs
+
+
 def test_demos_replayed_to_their_end_keep_the_experts_steps_after_success(dapg_run, ms3_demos, tmp_path):
     from dpr_data.loaders import demo_trajectories
     from dpr_models.rl.demos import DemoTransitions, replay_demos
