@@ -50,6 +50,9 @@ class RLConfig:
     """Width of the three hidden layers of every network."""
     lr: float = 3e-4
     """Adam learning rate of every network."""
+    policy_activation: Literal["auto", "tanh", "relu"] = "auto"
+    """The policy MLP's activation: auto is Tanh for PPO's policy (mjrl's gaussian_mlp) and ReLU for SAC's; relu
+    gives PPO's policy the layers that fit StackCube's demos more closely in the warm start."""
     # -- warm start and the demo term ---------------------------------------------------------------------
     bc_epochs: int = 200
     """Behaviour-cloning passes over the demos' transitions before any RL (dapg, rlpd; 0: no warm start)."""
@@ -196,6 +199,13 @@ class RLConfig:
     def warm_start(self) -> bool:
         """BC on the demos before RL: dapg and rlpd; ppo and sac start from scratch."""
         return self.bc_epochs > 0 and self.algo in ("dapg", "rlpd")
+
+    @property
+    def activation(self) -> str:
+        """The policy's activation, resolved: tanh or relu."""
+        if self.policy_activation != "auto":
+            return self.policy_activation
+        return "tanh" if self.on_policy else "relu"
 
     @property
     def online_norm(self) -> bool:

@@ -38,7 +38,8 @@ def resolve(path: Path, which: str = "best") -> Path:
 def load_state_policy(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[GaussianPolicy, dict]:
     try:
         cfg = json.loads((checkpoint / "config.json").read_text())
-        policy = GaussianPolicy(int(cfg["obs_dim"]), int(cfg["act_dim"]), int(cfg["hidden"]), bool(cfg["squash"]))
+        policy = GaussianPolicy(int(cfg["obs_dim"]), int(cfg["act_dim"]), int(cfg["hidden"]), bool(cfg["squash"]),
+                                activation=cfg.get("activation"))  # absent in a run made before the option: the default
         policy.load_state_dict(load_file(str(checkpoint / "policy.safetensors"), device="cpu"))
     except (OSError, KeyError, ValueError, TypeError, RuntimeError, SafetensorError) as e:
         raise ValueError(f"{checkpoint}: not a dapg checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None

@@ -58,18 +58,24 @@ class ObsNormalizer(nn.Module):
         return ((x - self.mean) / torch.sqrt(self.var).clamp_min(1e-2)).clamp(-self.clip, self.clip)
 
 
+ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+
+
 class GaussianPolicy(nn.Module):
     """obs (N, D) -> a Normal over actions (N, a). squash=False (PPO): state-independent log std, the mean is the
-    action (clipped to [-1, 1] by the env's space); squash=True (SAC): state-dependent log std, tanh-squashed."""
+    action (clipped to [-1, 1] by the env's space); squash=True (SAC): state-dependent log std, tanh-squashed.
+    `activation` (tanh, relu) of the hidden layers: None is Tanh unsquashed (mjrl's), ReLU squashed (SAC's)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int, squash: bool, init_log_std: float = -0.5):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, squash: bool, init_log_std: float = -0.5,
+                 activation: str | None = None):
         super().__init__()
         self.squash = squash
         self.norm = ObsNormalizer(obs_dim)
+        act = ACTIVATIONS[activation or ("relu" if squash else "tanh")]
         if squash:
-            self.net = mlp(obs_dim, 2 * act_dim, hidden, nn.ReLU, out_gain=0.01)
+            self.net = mlp(obs_dim, 2 * act_dim, hidden, act, out_gain=0.01)
         else:
-            self.net = mlp(obs_dim, act_dim, hidden, nn.Tanh, out_gain=0.01)
+            self.net = mlp(obs_dim, act_dim, hidden, act, out_gain=0.01)
             self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
 
     def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:

@@ -66,7 +66,7 @@ class Learner:
     def __init__(self, cfg: RLConfig, obs_dim: int, act_dim: int, device: torch.device):
         self.cfg = cfg
         self.policy = GaussianPolicy(obs_dim, act_dim, cfg.hidden, squash=not cfg.on_policy,
-                                     init_log_std=cfg.init_log_std).to(device)
+                                     init_log_std=cfg.init_log_std, activation=cfg.activation).to(device)
         if cfg.on_policy:
             self.value = ValueNet(obs_dim, cfg.hidden).to(device)
             self.opt = torch.optim.Adam([*self.policy.parameters(), *self.value.parameters()], lr=cfg.lr, eps=1e-5)
@@ -144,7 +144,7 @@ def _load(path: Path, hint: str = "") -> dict[str, torch.Tensor]:
 
 # What a run made before an option existed did, as that option's value: such a run resumes only with it.
 LEGACY = {"demo_resets": 0.0, "demo_reset_mode": "uniform", "demo_horizon_ratio": 0.0, "demo_horizon_min": 0,
-          "demo_reset_trajectories": 0, "demo_until": "success"}
+          "demo_reset_trajectories": 0, "demo_until": "success", "policy_activation": "auto"}
 REPLAY_OPTIONS = ("task", "demos", "control_mode", "demo_until")  # what shapes RUN/demos.safetensors
 DEMO_RESET_OPTIONS = ("demo_reset_mode", "demo_horizon_ratio", "demo_horizon_min", "reverse_step", "reverse_threshold",
                       "reverse_window", "demo_reset_trajectories")
@@ -259,7 +259,7 @@ def train(cfg: RLConfig) -> dict:
             raise ValueError(f"{cfg.demos}: demo states/actions are {demos.obs.shape[1]}/{demos.actions.shape[1]}-D, the "
                              f"env's {envs.obs_dim}/{envs.act_dim}-D")
         config = {**cfg.to_json(), "control_mode": control_mode, "robot": ROBOT, "obs_dim": envs.obs_dim,
-                  "act_dim": envs.act_dim, "squash": not cfg.on_policy, "demo_trajectories": demos.trajectories,
+                  "act_dim": envs.act_dim, "squash": not cfg.on_policy, "activation": cfg.activation, "demo_trajectories": demos.trajectories,
                   "demo_transitions": len(demos), "kind": KIND}
         write_json_atomic(out / "config.json", config)
         learner = Learner(cfg, envs.obs_dim, envs.act_dim, device)
