@@ -117,6 +117,10 @@ class RLConfig:
     """Log standard deviation of the policy's exploration noise at the start (after the warm start too). In
     pd_ee_delta_pose the demos' actions have a std of 0.01-0.13 in the arm dimensions: ManiSkill PPO's -0.5
     (std 0.6) drowns a warm-started policy (PickCube-v1: 2% after 140K steps, against 44% at 240K with -2)."""
+    value_warmup: int = 0
+    """PPO iterations (dapg, ppo) in which only the value function learns: the warm-started policy collects their
+    rollouts unchanged while the value fits their returns, so the first policy updates weigh actions by a trained
+    baseline rather than an untrained one (as --critic-warmup does for rlpd). 0: off."""
     # -- SAC (rlpd, sac) ----------------------------------------------------------------------------------
     batch_size: int = 256
     """Transitions per SAC update (rlpd: half from the demos, half online, as in RLPD)."""
@@ -159,7 +163,7 @@ class RLConfig:
                              f"minibatch), got {self.minibatch_size} and {self.batch_size}")
         for name in ("bc_epochs", "learning_starts", "critic_warmup", "eval_every", "keep_checkpoints", "demo_weight",
                      "ent_coef", "target_kl", "updates_per_step", "demo_horizon_ratio", "demo_horizon_min",
-                     "demo_reset_trajectories"):
+                     "demo_reset_trajectories", "value_warmup"):
             if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
                 raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {getattr(self, name)}")
         for name in ("gamma", "gae_lambda", "demo_decay", "tau", "reverse_threshold"):
@@ -176,6 +180,9 @@ class RLConfig:
             raise ValueError("--demo-reset-mode reverse needs --demo-resets > 0 (the share of episodes it starts)")
         if self.demo_reset_trajectories and self.demo_resets == 0:
             raise ValueError("--demo-reset-trajectories needs --demo-resets > 0 (the share of episodes it starts)")
+        if self.value_warmup and not self.on_policy:
+            raise ValueError(f"--value-warmup is for PPO's value function (dapg, ppo); --algo {self.algo} has "
+                             "--critic-warmup")
         if self.demo_resets > 0 and self.sim_backend == "physx_cuda":
             raise ValueError("--demo-resets runs on physx_cpu envs for now (not yet written for batched GPU envs)")
         if self.sim_backend == "physx_cpu" and self.num_envs != 1:

@@ -70,8 +70,9 @@ def gae(b: Batch, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]
 
 
 def update(policy: GaussianPolicy, value: ValueNet, opt: torch.optim.Optimizer, b: Batch, cfg, demo_weight: float,
-           demos=None, generator: torch.Generator | None = None) -> dict:
-    """PPO epochs over the batch; the demo term (weight demo_weight) on a demo minibatch beside each minibatch."""
+           demos=None, generator: torch.Generator | None = None, policy_frozen: bool = False) -> dict:
+    """PPO epochs over the batch; the demo term (weight demo_weight) on a demo minibatch beside each minibatch.
+    policy_frozen: the value loss alone (a value warm-up): the policy's parameters get no gradient and stay."""
     adv, ret = gae(b, cfg.gamma, cfg.gae_lambda)
     flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
     obs, act, logp0, adv, ret = flat(b.obs), flat(b.actions), flat(b.logp), flat(adv), flat(ret)
@@ -93,9 +94,9 @@ def update(policy: GaussianPolicy, value: ValueNet, opt: torch.optim.Optimizer, 
             pg = torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
             v_loss = 0.5 * (value(policy.norm(obs[idx])) - ret[idx]).pow(2).mean()
             ent = d.entropy().sum(-1).mean()
-            loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
+            loss = cfg.vf_coef * v_loss if policy_frozen else pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
             demo_loss = torch.zeros((), device=dev)
-            if demo_weight > 0 and demos is not None:
+            if demo_weight > 0 and demos is not None and not policy_frozen:
                 j = torch.randint(len(demos), (mb,), generator=generator).to(dev)
                 demo_loss = policy.demo_nll(demos.obs[j].to(dev), demos.actions[j].to(dev))
                 loss = loss + demo_weight * demo_loss

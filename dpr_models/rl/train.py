@@ -144,7 +144,7 @@ def _load(path: Path, hint: str = "") -> dict[str, torch.Tensor]:
 
 # What a run made before an option existed did, as that option's value: such a run resumes only with it.
 LEGACY = {"demo_resets": 0.0, "demo_reset_mode": "uniform", "demo_horizon_ratio": 0.0, "demo_horizon_min": 0,
-          "demo_reset_trajectories": 0, "demo_until": "success", "policy_activation": "auto"}
+          "demo_reset_trajectories": 0, "demo_until": "success", "policy_activation": "auto", "value_warmup": 0}
 REPLAY_OPTIONS = ("task", "demos", "control_mode", "demo_until")  # what shapes RUN/demos.safetensors
 DEMO_RESET_OPTIONS = ("demo_reset_mode", "demo_horizon_ratio", "demo_horizon_min", "reverse_step", "reverse_threshold",
                       "reverse_window", "demo_reset_trajectories")
@@ -366,9 +366,10 @@ def train(cfg: RLConfig) -> dict:
         running_ret = torch.zeros(envs.num_envs, dtype=torch.float64)  # returns of the episodes in progress
         roll = {"obs": obs, "pending": 0.0}
 
-        def on_policy_iteration(w: float, on_step) -> dict:
+        def on_policy_iteration(k: int, w: float, on_step) -> dict:
             batch, roll["obs"] = ppo.collect(learner.policy, learner.value, envs, roll["obs"], per_env, cfg.gamma, on_step)
-            stats = ppo.update(learner.policy, learner.value, learner.opt, batch, cfg, w, demos, gen)
+            stats = ppo.update(learner.policy, learner.value, learner.opt, batch, cfg, w, demos, gen,
+                               policy_frozen=k <= cfg.value_warmup)
             # after the update: its ratios compare log-probabilities under the normaliser of the rollout
             if cfg.online_norm:
                 learner.policy.norm.update(batch.obs.reshape(-1, batch.obs.shape[-1]))
@@ -439,7 +440,7 @@ def train(cfg: RLConfig) -> dict:
                         ep_success.append(ok)
 
             try:
-                stats = on_policy_iteration(w, on_step) if cfg.on_policy else off_policy_iteration(k, w, on_step)
+                stats = on_policy_iteration(k, w, on_step) if cfg.on_policy else off_policy_iteration(k, w, on_step)
             except NonFinite as e:
                 raise NonFinite(f"iteration {k}: {e}; stopped, {ckpts / 'last'} is intact") from None
             if curriculum is not None:

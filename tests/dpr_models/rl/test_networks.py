@@ -1,4 +1,4 @@
-"""The expert's policy networks: the activation option, saved and loaded with the checkpoint's config."""
+"""The expert's networks: the activation option, saved and loaded with the checkpoint's config; PPO's value warm-up."""
 
 from __future__ import annotations
 
@@ -10,9 +10,11 @@ import torch
 from safetensors.torch import save_file
 from torch import nn
 
+from dpr_models.rl import ppo
 from dpr_models.rl.config import RLConfig
+from dpr_models.rl.demos import DemoTransitions
 from dpr_models.rl.expert import load_state_policy
-from dpr_models.rl.networks import GaussianPolicy
+from dpr_models.rl.networks import GaussianPolicy, ValueNet
 
 
 def _acts(policy: GaussianPolicy) -> set[type]:
@@ -45,3 +47,41 @@ def test_a_checkpoint_loads_with_its_activation_and_an_old_one_with_the_default(
                                                               "squash": False, "activation": "gelu"}))
     with pytest.raises(ValueError, match="not a dapg checkpoint"):
         load_state_policy(tmp_path / "new")
+
+
+def _ppo_batch(policy: GaussianPolicy, value, T: int = 40, N: int = 2, D: int = 10) -> ppo.Batch:
+    g = torch.Generator().manual_seed(1)
+    obs = torch.randn(T, N, D, generator=g)
+    with torch.no_grad():
+        d = policy.dist(obs)
+        a = d.sample()
+        return ppo.Batch(obs=obs, actions=a, logp=d.log_prob(a).sum(-1), values=value(policy.norm(obs)),
+                         rewards=torch.randn(T, N, generator=g), dones=(torch.rand(T, N, generator=g) < 0.1).float(),
+                         next_value=torch.zeros(N))
+
+
+@pytest.mark.parametrize("frozen", [True, False])
+def test_a_value_warmup_update_moves_the_value_alone(frozen):
+    torch.manual_seed(0)
+    cfg = RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), minibatch_size=20, update_epochs=2,
+                   target_kl=0.0, value_warmup=1)
+    policy, value = GaussianPolicy(10, 3, 16, squash=False), ValueNet(10, 16)
+    opt = torch.optim.Adam([*policy.parameters(), *value.parameters()], lr=1e-2)
+    before_p = {k: v.clone() for k, v in policy.state_dict().items()}
+    before_v = {k: v.clone() for k, v in value.state_dict().items()}
+    demos = DemoTransitions(obs=torch.randn(30, 10), actions=torch.rand(30, 3) * 2 - 1, rewards=torch.zeros(30),
+                            next_obs=torch.randn(30, 10), terminated=torch.zeros(30, dtype=torch.bool), trajectories=1,
+                            replayed=1)
+    stats = ppo.update(policy, value, opt, _ppo_batch(policy, value), cfg, demo_weight=0.1, demos=demos,
+                       policy_frozen=frozen)
+    moved_p = any(not torch.equal(before_p[k], v) for k, v in policy.state_dict().items())
+    moved_v = any(not torch.equal(before_v[k], v) for k, v in value.state_dict().items())
+    assert moved_v and moved_p == (not frozen)
+    assert (stats["demo_loss"] == 0.0) == frozen  # the warm-up leaves the demo term out too
+
+
+def test_value_warmup_is_for_ppo():
+    with pytest.raises(ValueError, match="--value-warmup is for PPO's value function"):
+        RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), algo="rlpd", value_warmup=2)
+    with pytest.raises(ValueError, match="--value-warmup must be a finite number >= 0"):
+        RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), value_warmup=-1)

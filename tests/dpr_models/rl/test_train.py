@@ -390,6 +390,10 @@ def test_runs_made_before_an_option_existed_resume_only_with_what_they_did():
     _check_resume(before_until, now(), Path("o"))
     with pytest.raises(ValueError, match="--demo-until end "):
         _check_resume(before_until, now(demo_until="end"), Path("o"))
+    before_warmup = {k: v for k, v in now().items() if k != "value_warmup"}  # its policy moved from iteration 1
+    _check_resume(before_warmup, now(), Path("o"))
+    with pytest.raises(ValueError, match="--value-warmup 2 "):
+        _check_resume(before_warmup, now(value_warmup=2), Path("o"))
 
 
 def test_reverse_curriculum_moves_a_mastered_start_back_and_resumes():
