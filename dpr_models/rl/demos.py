@@ -109,52 +109,99 @@ def check_demos(demos: Path, task: str, control_mode: str) -> str:
     return d.control_mode
 
 
+_REPLAY: dict = {}  # a replay worker's env (built once a process)
+
+
+def _replay_one(env, t, until: str) -> dict | None:
+    """One trajectory replayed from its seed: its rows up to its first (until "success") or last success, or None if
+    it never succeeds."""
+    env.reset(seed=t.seed, options={"reconfigure": True})  # as collect-demos rebuilt its scene
+    obs = state_obs(env)[0]
+    rows: dict[str, list] = {k: [] for k in REPLAY_FIELDS}
+    succeeded = False
+    for a, ran in zip(t.actions, t.stepped):  # a DART build: it stepped `ran`; `a` is the expert's label
+        rows["states"].append(env.unwrapped.get_state()[0].cpu().numpy())
+        nxt, r, term, _, info = env.step(torch.from_numpy(np.clip(ran, -1, 1))[None])
+        nxt = nxt.cpu().numpy()[0]
+        s = bool(np.asarray(info["success"].cpu()).reshape(-1)[0])
+        for k, v in (("obs", obs), ("actions", np.clip(a, -1, 1)), ("rewards", float(r.cpu().reshape(-1)[0])),
+                     ("next_obs", nxt), ("terminated", s), ("stepped", np.clip(ran, -1, 1))):
+            rows[k].append(v)
+        obs = nxt
+        succeeded |= s
+        if s and until == "success":
+            break
+    if not succeeded:
+        return None
+    last = len(rows["terminated"]) - rows["terminated"][::-1].index(True)  # to the last success
+    return {k: v[:last] for k, v in rows.items()}
+
+
+def _replay_worker_init(task: str, control_mode: str, horizon: int, robot: str | None) -> None:
+    torch.set_num_threads(1)  # one process per core
+    _REPLAY["env"] = make_state_env(task, control_mode, horizon, robot)
+
+
+def _replay_worker(trajs: list, until: str) -> list[dict | None]:
+    return [_replay_one(_REPLAY["env"], t, until) for t in trajs]
+
+
+REPLAY_FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated", "states", "stepped")
+REPLAY_CHUNK = 8  # the most trajectories a worker replays per task (the progress bar's grain)
+
+
 def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = True,
-                 until: str = "success") -> DemoTransitions:
+                 until: str = "success", workers: int = 1) -> DemoTransitions:
     """Replay the train split's trajectories; every array in float32 and finite, or a DataError naming the step.
     Each is kept up to its first success (`until` "success") or to its last ("end": the expert's steps after
     the first too, such as the rest of ManiSkill's StackCube planner opening the gripper; `terminated` marks
-    every step that ends in a success). A trajectory that never succeeds is left out."""
+    every step that ends in a success). A trajectory that never succeeds is left out. `workers` > 1 replays in
+    that many env processes (each trajectory from its own seed in a rebuilt scene: the same transitions as one
+    process, in the same order)."""
     if until not in ("success", "end"):
         raise ValueError(f"until: success or end, got {until!r}")
     d = demo_trajectories(demos, "train")
     trajs = [t for t in d.trajectories if t.seed is not None]
     if not trajs:
         raise DataError(f"{demos}: no train trajectory records its episode seed (nothing to replay)")
-    longest = max(len(t.actions) for t in trajs)
-    env = make_state_env(task, control_mode, longest + 1, d.robot)
-    cols: dict[str, list] = {k: [] for k in ("obs", "actions", "rewards", "next_obs", "terminated", "states", "stepped")}
-    ok, first = 0, []
+    for t in trajs:
+        for a in (t.actions, t.stepped):
+            if not np.isfinite(a).all():
+                step = int(np.flatnonzero(~np.isfinite(a).all(1))[0])
+                raise DataError(f"{demos}: trajectory {t.trajectory} has a non-finite action at step {step}")
+    horizon = max(len(t.actions) for t in trajs) + 1
+    bar = tqdm(total=len(trajs), desc=f"replay {task} demos", unit="traj", disable=not progress, dynamic_ncols=True)
+    results: list[dict | None] = []
     try:
-        for t in tqdm(trajs, desc=f"replay {task} demos", unit="traj", disable=not progress, dynamic_ncols=True):
-            for a in (t.actions, t.stepped):
-                if not np.isfinite(a).all():
-                    step = int(np.flatnonzero(~np.isfinite(a).all(1))[0])
-                    raise DataError(f"{demos}: trajectory {t.trajectory} has a non-finite action at step {step}")
-            env.reset(seed=t.seed, options={"reconfigure": True})  # as collect-demos rebuilt its scene
-            obs = state_obs(env)[0]
-            rows = {k: [] for k in cols}
-            succeeded = False
-            for a, ran in zip(t.actions, t.stepped):  # a DART build: it stepped `ran`; `a` is the expert's label
-                rows["states"].append(env.unwrapped.get_state()[0].cpu().numpy())
-                nxt, r, term, _, info = env.step(torch.from_numpy(np.clip(ran, -1, 1))[None])
-                nxt = nxt.cpu().numpy()[0]
-                s = bool(np.asarray(info["success"].cpu()).reshape(-1)[0])
-                for k, v in (("obs", obs), ("actions", np.clip(a, -1, 1)), ("rewards", float(r.cpu().reshape(-1)[0])),
-                             ("next_obs", nxt), ("terminated", s), ("stepped", np.clip(ran, -1, 1))):
-                    rows[k].append(v)
-                obs = nxt
-                succeeded |= s
-                if s and until == "success":
-                    break
-            if succeeded:
-                ok += 1
-                first.append(len(cols["obs"]))
-                last = len(rows["terminated"]) - rows["terminated"][::-1].index(True)  # to the last success
-                for k in cols:
-                    cols[k] += rows[k][:last]
+        if workers > 1 and len(trajs) > 1:
+            from dpr_data.loaders import SIMULATOR, worker_pool
+
+            n = max(1, min(REPLAY_CHUNK, -(-len(trajs) // workers)))  # every worker busy, even on a few demos
+            chunks = [trajs[i:i + n] for i in range(0, len(trajs), n)]
+            with worker_pool(min(workers, len(chunks)), initializer=_replay_worker_init,
+                             initargs=(task, control_mode, horizon, d.robot), preload=(SIMULATOR, __name__)) as pool:
+                futures = [pool.submit(_replay_worker, c, until) for c in chunks]
+                for f in futures:  # in the trajectories' order
+                    results += f.result()
+                    bar.update(len(results) - bar.n)
+        else:
+            env = make_state_env(task, control_mode, horizon, d.robot)
+            try:
+                for t in trajs:
+                    results.append(_replay_one(env, t, until))
+                    bar.update(1)
+            finally:
+                env.close()
     finally:
-        env.close()
+        bar.close()
+    cols: dict[str, list] = {k: [] for k in REPLAY_FIELDS}
+    ok, first = 0, []
+    for rows in results:
+        if rows is not None:
+            ok += 1
+            first.append(len(cols["obs"]))
+            for k in cols:
+                cols[k] += rows[k]
     if ok == 0:
         raise DataError(f"{demos}: none of the {len(trajs)} train trajectories succeeds when replayed from its seed in "
                         f"a state env ({control_mode}); were they recorded with another robot or control mode?")

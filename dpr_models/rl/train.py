@@ -230,7 +230,8 @@ def train(cfg: RLConfig) -> dict:
         except (OSError, SafetensorError, KeyError, ValueError) as e:
             raise ValueError(f"{demo_file}: unreadable ({e}); delete it to replay the demos again") from None
     else:
-        demos = replay_demos(Path(cfg.demos), cfg.task, control_mode, cfg.progress, cfg.demo_until)
+        demos = replay_demos(Path(cfg.demos), cfg.task, control_mode, cfg.progress, cfg.demo_until,
+                             workers=cfg.workers if cfg.sim_backend == "physx_cpu" else 1)
         demos.save(demo_file)
     starts = None
     if cfg.demo_resets > 0:

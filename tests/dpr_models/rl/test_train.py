@@ -64,7 +64,7 @@ def test_demos_replayed_to_their_end_keep_the_experts_steps_after_success(dapg_r
     from dpr_models.rl.demos import DemoTransitions, replay_demos
 
     cut = DemoTransitions.load(dapg_run / "demos.safetensors")  # the default: each demo up to its first success
-    whole = replay_demos(ms3_demos, "PickCube-v1", "pd_ee_delta_pose", progress=False, until="end")
+    whole = replay_demos(ms3_demos, "PickCube-v1", "pd_ee_delta_pose", progress=False, until="end")  # in-process
     whole.save(tmp_path / "d.safetensors")
     whole = DemoTransitions.load(tmp_path / "d.safetensors")
     train = demo_trajectories(ms3_demos, "train")
@@ -76,7 +76,9 @@ def test_demos_replayed_to_their_end_keep_the_experts_steps_after_success(dapg_r
 
     np.testing.assert_array_equal(dataclasses.replace(cut, first=None).first_steps(), b)  # a cache made before `first`
     idx, starts = whole.start_steps(whole.trajectories)  # demo resets start up to each demo's first success only
-    torch.testing.assert_close(whole.obs[idx], cut.obs)
+    # the run replayed in its 2 worker processes, this replay in one: the same transitions, bit for bit
+    for f in ("obs", "actions", "rewards", "next_obs", "states"):
+        assert torch.equal(getattr(whole, f)[idx], getattr(cut, f)), f
     np.testing.assert_array_equal(starts, b)
     with pytest.raises(ValueError, match="--demo-until end, the run has success"):
         DemoTransitions.load(tmp_path / "d.safetensors", "success")
