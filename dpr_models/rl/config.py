@@ -50,6 +50,10 @@ class RLConfig:
     """Width of the three hidden layers of every network."""
     lr: float = 3e-4
     """Adam learning rate of every network."""
+    policy_lr: float = 0.0
+    """Adam learning rate of the policy alone (0: --lr). A warm-started policy is fine-tuned: at PPO's 3e-4 the
+    first update's steps moved StackCube's BC policy by a KL of 0.75 a step (its gripper's mean by 0.2, at an
+    exploration std of 0.135), undoing the warm start; 3e-5 moves it by about 0.01 a step."""
     policy_activation: Literal["auto", "tanh", "relu"] = "auto"
     """The policy MLP's activation: auto is Tanh for PPO's policy (mjrl's gaussian_mlp) and ReLU for SAC's; relu
     gives PPO's policy the layers that fit StackCube's demos more closely in the warm start."""
@@ -163,7 +167,7 @@ class RLConfig:
                              f"minibatch), got {self.minibatch_size} and {self.batch_size}")
         for name in ("bc_epochs", "learning_starts", "critic_warmup", "eval_every", "keep_checkpoints", "demo_weight",
                      "ent_coef", "target_kl", "updates_per_step", "demo_horizon_ratio", "demo_horizon_min",
-                     "demo_reset_trajectories", "value_warmup"):
+                     "demo_reset_trajectories", "value_warmup", "policy_lr"):
             if not getattr(self, name) >= 0 or not math.isfinite(getattr(self, name)):
                 raise ValueError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {getattr(self, name)}")
         for name in ("gamma", "gae_lambda", "demo_decay", "tau", "reverse_threshold"):
@@ -213,6 +217,11 @@ class RLConfig:
         if self.policy_activation != "auto":
             return self.policy_activation
         return "tanh" if self.on_policy else "relu"
+
+    @property
+    def actor_lr(self) -> float:
+        """The policy's learning rate, resolved."""
+        return self.policy_lr or self.lr
 
     @property
     def online_norm(self) -> bool:

@@ -49,7 +49,7 @@ class SAC:
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
         self.log_alpha = torch.nn.Parameter(torch.tensor(math.log(cfg.init_alpha), device=self.q_target.qs[0][0].weight.device))
         self.target_entropy = -float(act_dim)
-        self.actor_opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+        self.actor_opt = torch.optim.Adam(policy.parameters(), lr=cfg.actor_lr)
         self.q_opt = torch.optim.Adam(self.q.parameters(), lr=cfg.lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr)
         self.updates = 0

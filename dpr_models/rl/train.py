@@ -69,7 +69,9 @@ class Learner:
                                      init_log_std=cfg.init_log_std, activation=cfg.activation).to(device)
         if cfg.on_policy:
             self.value = ValueNet(obs_dim, cfg.hidden).to(device)
-            self.opt = torch.optim.Adam([*self.policy.parameters(), *self.value.parameters()], lr=cfg.lr, eps=1e-5)
+            # the policy's group first: the saved state is by parameter index, the same as with one group
+            self.opt = torch.optim.Adam([{"params": list(self.policy.parameters()), "lr": cfg.actor_lr},
+                                         {"params": list(self.value.parameters())}], lr=cfg.lr, eps=1e-5)
             self.sac = None
         else:
             self.sac = SAC(self.policy, obs_dim, act_dim, cfg)
@@ -144,7 +146,7 @@ def _load(path: Path, hint: str = "") -> dict[str, torch.Tensor]:
 
 # What a run made before an option existed did, as that option's value: such a run resumes only with it.
 LEGACY = {"demo_resets": 0.0, "demo_reset_mode": "uniform", "demo_horizon_ratio": 0.0, "demo_horizon_min": 0,
-          "demo_reset_trajectories": 0, "demo_until": "success", "policy_activation": "auto", "value_warmup": 0}
+          "demo_reset_trajectories": 0, "demo_until": "success", "policy_activation": "auto", "value_warmup": 0, "policy_lr": 0.0}
 REPLAY_OPTIONS = ("task", "demos", "control_mode", "demo_until")  # what shapes RUN/demos.safetensors
 DEMO_RESET_OPTIONS = ("demo_reset_mode", "demo_horizon_ratio", "demo_horizon_min", "reverse_step", "reverse_threshold",
                       "reverse_window", "demo_reset_trajectories")

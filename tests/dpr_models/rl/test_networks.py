@@ -1,4 +1,4 @@
-"""The expert's networks: the activation option, saved and loaded with the checkpoint's config; PPO's value warm-up."""
+"""The expert's networks: the activation option, saved and loaded with the checkpoint's config; PPO's value warm-up; the policy's learning rate."""
 
 from __future__ import annotations
 
@@ -85,3 +85,27 @@ def test_value_warmup_is_for_ppo():
         RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), algo="rlpd", value_warmup=2)
     with pytest.raises(ValueError, match="--value-warmup must be a finite number >= 0"):
         RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), value_warmup=-1)
+
+
+def test_policy_lr_is_the_policys_alone_and_moves_it_less():
+    from dpr_models.rl.train import Learner
+
+    shifts = {}
+    obs = torch.randn(200, 10, generator=torch.Generator().manual_seed(2))
+    for plr in (0.0, 3e-5):
+        torch.manual_seed(0)
+        cfg = RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), minibatch_size=20, update_epochs=2,
+                       target_kl=0.0, policy_lr=plr)
+        learner = Learner(cfg, 10, 3, torch.device("cpu"))
+        policy_group, value_group = learner.opt.param_groups
+        assert policy_group["params"] == list(learner.policy.parameters()) and policy_group["lr"] == (plr or cfg.lr)
+        assert value_group["params"] == list(learner.value.parameters()) and value_group["lr"] == cfg.lr
+        with torch.no_grad():
+            before = learner.policy.dist(obs).mean
+        ppo.update(learner.policy, learner.value, learner.opt, _ppo_batch(learner.policy, learner.value), cfg, 0.0)
+        with torch.no_grad():
+            shifts[plr] = float((learner.policy.dist(obs).mean - before).abs().mean())
+    assert 0 < shifts[3e-5] < shifts[0.0] / 3
+    sac = Learner(RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), algo="rlpd", policy_lr=1e-5), 10, 3,
+                  torch.device("cpu")).sac
+    assert sac.actor_opt.param_groups[0]["lr"] == 1e-5 and sac.q_opt.param_groups[0]["lr"] == 3e-4

@@ -396,6 +396,10 @@ def test_runs_made_before_an_option_existed_resume_only_with_what_they_did():
     _check_resume(before_warmup, now(), Path("o"))
     with pytest.raises(ValueError, match="--value-warmup 2 "):
         _check_resume(before_warmup, now(value_warmup=2), Path("o"))
+    before_plr = {k: v for k, v in now().items() if k != "policy_lr"}  # its policy learned at --lr
+    _check_resume(before_plr, now(), Path("o"))
+    with pytest.raises(ValueError, match="--policy-lr 3e-05 "):
+        _check_resume(before_plr, now(policy_lr=3e-5), Path("o"))
 
 
 def test_reverse_curriculum_moves_a_mastered_start_back_and_resumes():
