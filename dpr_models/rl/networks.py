@@ -108,8 +108,13 @@ class GaussianPolicy(nn.Module):
     def demo_mse(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Squared error of the deterministic action to demo actions (N, a), summed over action dimensions: the
         warm start, and the demo term of the squashed (SAC) policy, whose likelihood would fight the entropy
-        bonus by shrinking the std."""
-        return (self.act(obs) - actions).pow(2).sum(-1).mean()
+        bonus by shrinking the std. Unsquashed (PPO), the Gaussian's own mean is fitted, not its clip to [-1, 1]:
+        the clip has no gradient past +-1, so a mean fitted through it (a gripper's +-1 commands) drifts without
+        bound (StackCube's warm start: gripper means of +-40, which the exploration noise never brings back
+        across 0 to let go, and a demo negative log-likelihood of 1800)."""
+        if self.squash:
+            return (self.act(obs) - actions).pow(2).sum(-1).mean()
+        return (self.dist(obs).mean - actions).pow(2).sum(-1).mean()
 
     def demo_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.demo_mse(obs, actions) if self.squash else self.demo_nll(obs, actions)

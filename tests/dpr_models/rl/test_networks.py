@@ -109,3 +109,29 @@ def test_policy_lr_is_the_policys_alone_and_moves_it_less():
     sac = Learner(RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), algo="rlpd", policy_lr=1e-5), 10, 3,
                   torch.device("cpu")).sac
     assert sac.actor_opt.param_groups[0]["lr"] == 1e-5 and sac.q_opt.param_groups[0]["lr"] == 3e-4
+
+
+@pytest.mark.parametrize("squash", [False, True])
+def test_the_warm_start_fits_a_grippers_commands_without_drifting_past_them(squash):
+    """Demo actions at the bounds (a gripper's +-1): PPO's unsquashed mean is fitted itself, not through the clip to
+    [-1, 1], which has no gradient past the bounds (a mean fitted through it drifted to +-20 here, +-40 in
+    StackCube's warm start: the exploration noise then never let go)."""
+    from dpr_models.rl.train import bc_warm_start
+
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(1)
+    obs = torch.randn(512, 10, generator=g)
+    act = torch.stack([0.1 * obs[:, 1], -0.05 * obs[:, 2], torch.sign(obs[:, 0])], 1)
+    demos = DemoTransitions(obs=obs, actions=act, rewards=torch.zeros(512), next_obs=obs,
+                            terminated=torch.zeros(512, dtype=torch.bool), trajectories=1, replayed=1)
+    cfg = RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), algo="dapg" if not squash else "rlpd",
+                   bc_epochs=150, bc_batch_size=64, policy_activation="relu")
+    policy = GaussianPolicy(10, 3, 64, squash=squash, init_log_std=cfg.init_log_std, activation="relu")  # as Learner
+    policy.norm.update(obs)
+    bc_warm_start(policy, demos, cfg, torch.device("cpu"), torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        a = policy.act(obs)
+        assert float((a - act).pow(2).mean()) < 0.01
+        if not squash:  # the Gaussian's mean itself sits at the commands: the demos stay likely under it
+            assert float(policy.dist(obs).mean[:, 2].abs().max()) < 1.2
+            assert float(policy.demo_nll(obs, act)) < 0
