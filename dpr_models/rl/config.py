@@ -51,9 +51,8 @@ class RLConfig:
     lr: float = 3e-4
     """Adam learning rate of every network."""
     policy_lr: float = 0.0
-    """Adam learning rate of the policy alone (0: --lr). A warm-started policy is fine-tuned: at PPO's 3e-4 the
-    first update's steps moved StackCube's BC policy by a KL of 0.75 a step (its gripper's mean by 0.2, at an
-    exploration std of 0.135), undoing the warm start; 3e-5 moves it by about 0.01 a step."""
+    """Adam learning rate of the policy alone (0: --lr), to fine-tune a warm start gently (StackCube's DART warm
+    start: a first PPO step moves it by a KL of 0.014 at 3e-4, 0.002 at 1e-4)."""
     policy_activation: Literal["auto", "tanh", "relu"] = "auto"
     """The policy MLP's activation: auto is Tanh for PPO's policy (mjrl's gaussian_mlp) and ReLU for SAC's; relu
     gives PPO's policy the layers that fit StackCube's demos more closely in the warm start."""
