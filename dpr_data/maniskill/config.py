@@ -106,6 +106,8 @@ class CollectDemosConfig(DemosOutput):
             raise ConfigError(f"--action-noise must be in [0, 1] (a std in normalised action units), got {self.action_noise}")
         if not 0 <= self.action_noise_rho < 1:
             raise ConfigError(f"--action-noise-rho must be in [0, 1), got {self.action_noise_rho}")
+        if self.action_noise_rho and not self.action_noise:
+            raise ConfigError("--action-noise-rho correlates the noise of --action-noise: give --action-noise STD too")
 
     def output_config(self) -> dict:
         d = super().output_config()

@@ -138,11 +138,19 @@ def _replay_one(env, t, until: str) -> dict | None:
 
 
 def _replay_worker_init(task: str, control_mode: str, horizon: int, robot: str | None) -> None:
+    """Build the worker's env; an error is kept and raised by its first task, so the main process reports it in
+    one line (an initializer that raises only breaks the pool, and its message is lost)."""
     torch.set_num_threads(1)  # one process per core
-    _REPLAY["env"] = make_state_env(task, control_mode, horizon, robot)
+    _REPLAY.clear()
+    try:
+        _REPLAY["env"] = make_state_env(task, control_mode, horizon, robot)
+    except Exception as e:  # noqa: BLE001 - any start-up failure (control mode, robot, renderer) is reported
+        _REPLAY["error"] = str(e) if isinstance(e, DataError) else f"{task}: {type(e).__name__}: {e}"
 
 
 def _replay_worker(trajs: list, until: str) -> list[dict | None]:
+    if "error" in _REPLAY:
+        raise DataError(_REPLAY["error"])
     return [_replay_one(_REPLAY["env"], t, until) for t in trajs]
 
 
@@ -174,7 +182,9 @@ def replay_demos(demos: Path, task: str, control_mode: str, progress: bool = Tru
     results: list[dict | None] = []
     try:
         if workers > 1 and len(trajs) > 1:
-            from dpr_data.loaders import SIMULATOR, worker_pool
+            from dpr_data.loaders import SIMULATOR, check_task, worker_pool
+
+            check_task(task)  # one line for an unknown task or missing assets, before any process starts
 
             n = max(1, min(REPLAY_CHUNK, -(-len(trajs) // workers)))  # every worker busy, even on a few demos
             chunks = [trajs[i:i + n] for i in range(0, len(trajs), n)]

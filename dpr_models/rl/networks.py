@@ -71,7 +71,10 @@ class GaussianPolicy(nn.Module):
         super().__init__()
         self.squash = squash
         self.norm = ObsNormalizer(obs_dim)
-        act = ACTIVATIONS[activation or ("relu" if squash else "tanh")]
+        name = activation or ("relu" if squash else "tanh")
+        if name not in ACTIVATIONS:
+            raise ValueError(f"activation {name!r}: choose one of {', '.join(ACTIVATIONS)}")
+        act = ACTIVATIONS[name]
         if squash:
             self.net = mlp(obs_dim, 2 * act_dim, hidden, act, out_gain=0.01)
         else:

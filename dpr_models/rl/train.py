@@ -422,7 +422,7 @@ def train(cfg: RLConfig) -> dict:
 
         while state["env_steps"] < cfg.total_env_steps:
             k = state["iteration"] + 1
-            w = cfg.demo_weight_at(k)
+            w = 0.0 if k <= cfg.value_warmup else cfg.demo_weight_at(k)  # the warm-up has no demo term (logged as 0)
             t_it = time.perf_counter()
             ep_returns, ep_success, demo_success = [], [], []
 

@@ -216,7 +216,7 @@ def test_action_noise_steps_perturbed_actions_and_records_the_experts_correction
     with pytest.raises(OutputError, match="action_noise"):  # without noise: another build (the fixture's untouched)
         collect_demos(CollectDemosConfig(**cfg))
     assert verify(task_dir).ok
-    for bad in (dict(action_noise=-0.1), dict(action_noise=2.0), dict(action_noise_rho=1.0)):
+    for bad in (dict(action_noise=-0.1), dict(action_noise=2.0), dict(action_noise_rho=1.0), dict(action_noise_rho=0.5)):
         with pytest.raises(ConfigError, match="--action-noise"):
             CollectDemosConfig(**cfg, **bad)
 

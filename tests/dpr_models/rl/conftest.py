@@ -14,6 +14,10 @@ TINY = ["--steps-per-iteration", "100", "--bc-epochs", "3", "--eval-episodes", "
         "--minibatch-size", "50", "--update-epochs", "2", "--max-episode-steps", "20", "--no-progress"]
 
 
+# the shared run's options besides task, demos and out: 2 iterations, the first a value warm-up
+RUN = ["--workers", "2", "--total-env-steps", "200", "--keep-checkpoints", "5", "--value-warmup", "1", *TINY]
+
+
 def rows(run: Path) -> list[dict]:
     return list(csv.DictReader(open(run / "metrics.csv")))
 
@@ -21,8 +25,7 @@ def rows(run: Path) -> list[dict]:
 @pytest.fixture(scope="session")
 def dapg_run(ms3_demos, tmp_path_factory) -> Path:
     def build(d: Path) -> None:
-        assert main(["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(d / "run"), "--workers",
-                     "2", "--total-env-steps", "200", "--keep-checkpoints", "5", *TINY]) == 0
+        assert main(["dapg", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(d / "run"), *RUN]) == 0
 
     return built_once(tmp_path_factory, "dapg", build) / "run"
 

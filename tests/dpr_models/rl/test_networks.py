@@ -45,7 +45,7 @@ def test_a_checkpoint_loads_with_its_activation_and_an_old_one_with_the_default(
         assert same == (want is nn.ReLU)  # the same weights through other layers act otherwise
     (tmp_path / "new" / "config.json").write_text(json.dumps({"obs_dim": 10, "act_dim": 3, "hidden": 16,
                                                               "squash": False, "activation": "gelu"}))
-    with pytest.raises(ValueError, match="not a dapg checkpoint"):
+    with pytest.raises(ValueError, match="not a dapg checkpoint .*activation 'gelu': choose one of tanh, relu"):
         load_state_policy(tmp_path / "new")
 
 
@@ -114,7 +114,7 @@ def test_policy_lr_is_the_policys_alone_and_moves_it_less():
 @pytest.mark.parametrize("squash", [False, True])
 def test_the_warm_start_fits_a_grippers_commands_without_drifting_past_them(squash):
     """Demo actions at the bounds (a gripper's +-1): PPO's unsquashed mean is fitted itself, not through the clip to
-    [-1, 1], which has no gradient past the bounds (a mean fitted through it drifted to +-20 here, +-40 in
+    [-1, 1], which has no gradient past the bounds (a mean fitted through it drifted to +-13 here, +-40 in
     StackCube's warm start: the exploration noise then never let go)."""
     from dpr_models.rl.train import bc_warm_start
 

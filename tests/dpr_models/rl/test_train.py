@@ -18,7 +18,7 @@ from safetensors.torch import load_file
 
 from dpr_models.cli import main
 
-from .conftest import TINY, rows
+from .conftest import RUN, TINY, rows
 
 
 def test_replayed_demos_are_real_states_of_successful_trajectories(dapg_run, ms3_demos):
@@ -95,16 +95,18 @@ def test_warm_start_then_iterations_with_a_decaying_demo_term(dapg_run):
     assert [int(x["iteration"]) for x in r] == [0, 1, 2]
     assert [int(x["env_steps"]) for x in r] == [0, 100, 200]
     assert r[0]["bc_loss"] != "" and r[0]["success_rate"] != ""  # the BC-only success rate, before any RL
-    w = [float(x["demo_weight"]) for x in r]
-    np.testing.assert_allclose(w, [0.1 * 0.95 ** k for k in range(3)], rtol=1e-6)
-    for x in r[1:]:
-        assert float(x["demo_loss"]) != 0 and x["pg_loss"] != "" and x["success_rate"] != ""
+    w = [float(x["demo_weight"]) for x in r]  # iteration 1 is the value warm-up: no demo term
+    np.testing.assert_allclose(w, [0.1, 0.0, 0.1 * 0.95 ** 2], rtol=1e-6)
+    assert float(r[1]["demo_loss"]) == 0 and float(r[1]["approx_kl"]) == 0 and float(r[1]["value_loss"]) > 0
+    assert float(r[2]["demo_loss"]) != 0 and r[2]["pg_loss"] != ""
+    assert all(x["success_rate"] != "" for x in r)
     cfg = json.loads((dapg_run / "config.json").read_text())
     assert (cfg["algo"], cfg["control_mode"], cfg["obs_dim"], cfg["act_dim"]) == ("dapg", "pd_ee_delta_pose", 42, 7)
     # a gradient step changed the policy, and the normaliser moved with the rollouts
     ck = dapg_run / "checkpoints"
-    first, last = (load_file(str(ck / n / "policy.safetensors")) for n in ("000000", "last"))
+    first, warm, last = (load_file(str(ck / n / "policy.safetensors")) for n in ("000000", "000001", "last"))
     assert os.readlink(ck / "last") == "000002"
+    assert all(torch.equal(first[k], warm[k]) for k in first if k.startswith("net.") or k == "log_std")  # frozen
     assert {"norm.mean", "norm.var", "log_std"} <= set(last)
     assert any(not torch.equal(first[k], last[k]) for k in first if k.startswith("net."))
     assert float(last["norm.count"]) > float(first["norm.count"])
@@ -273,8 +275,7 @@ def test_resume_from_another_working_directory_and_refusing_other_demos(dapg_run
     shutil.copytree(dapg_run, copy, symlinks=True)
     before = rows(copy)
     monkeypatch.chdir(ms3_demos.parent)
-    args = ["--task", "PickCube-v1", "--out", str(copy), "--workers", "2", "--total-env-steps", "200",
-            "--keep-checkpoints", "5", *TINY, "--resume"]
+    args = ["--task", "PickCube-v1", "--out", str(copy), *RUN, "--resume"]
     assert main(["dapg", "--demos", ms3_demos.name, *args]) == 0  # the same demos spelt relatively: already done
     assert rows(copy) == before
     other = tmp_path / "other"
