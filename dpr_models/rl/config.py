@@ -226,9 +226,13 @@ class RLConfig:
     def online_norm(self) -> bool:
         return self.obs_norm == "online" or (self.obs_norm == "auto" and self.algo != "rlpd")
 
+    def policy_frozen(self, iteration: int) -> bool:
+        """Iteration k is a value warm-up: the value function alone learns."""
+        return 1 <= iteration <= self.value_warmup
+
     def demo_weight_at(self, iteration: int) -> float:
-        """lambda0 * lambda1^k; 0 for the from-scratch variants (ppo, sac)."""
-        if self.algo in ("ppo", "sac"):
+        """lambda0 * lambda1^k; 0 for the from-scratch variants (ppo, sac) and in a value warm-up."""
+        if self.algo in ("ppo", "sac") or self.policy_frozen(iteration):
             return 0.0
         return self.demo_weight * self.demo_decay ** iteration
 

@@ -372,7 +372,7 @@ def train(cfg: RLConfig) -> dict:
         def on_policy_iteration(k: int, w: float, on_step) -> dict:
             batch, roll["obs"] = ppo.collect(learner.policy, learner.value, envs, roll["obs"], per_env, cfg.gamma, on_step)
             stats = ppo.update(learner.policy, learner.value, learner.opt, batch, cfg, w, demos, gen,
-                               policy_frozen=k <= cfg.value_warmup)
+                               policy_frozen=cfg.policy_frozen(k))
             # after the update: its ratios compare log-probabilities under the normaliser of the rollout
             if cfg.online_norm:
                 learner.policy.norm.update(batch.obs.reshape(-1, batch.obs.shape[-1]))
@@ -422,7 +422,7 @@ def train(cfg: RLConfig) -> dict:
 
         while state["env_steps"] < cfg.total_env_steps:
             k = state["iteration"] + 1
-            w = 0.0 if k <= cfg.value_warmup else cfg.demo_weight_at(k)  # the warm-up has no demo term (logged as 0)
+            w = cfg.demo_weight_at(k)
             t_it = time.perf_counter()
             ep_returns, ep_success, demo_success = [], [], []
 
