@@ -97,11 +97,33 @@ def adopt_environment(environ: dict[str, str]) -> None:
         os.environ.update(environ)
 
 
+_INIT_FAILURE: Exception | None = None  # in a worker: what its initializer raised
+
+
 def _start(initializer: Callable | None, initargs: tuple, environ: dict[str, str]) -> None:
+    global _INIT_FAILURE
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     adopt_environment(environ)
+    _INIT_FAILURE = None
     if initializer is not None:
-        initializer(*initargs)
+        try:
+            initializer(*initargs)
+        except Exception as e:  # noqa: BLE001 - kept for the units: raised here it would only break the pool
+            _INIT_FAILURE = e
+
+
+def _call(fn: Callable, args: tuple, kwargs: dict):
+    if _INIT_FAILURE is not None:
+        raise _INIT_FAILURE
+    return fn(*args, **kwargs)
+
+
+class _Pool(ProcessPoolExecutor):
+    """Each unit raises its worker's initializer error, if it had one, as the unit's own (as a Ray task does):
+    concurrent.futures would break the whole pool on it and lose the message (BrokenProcessPool)."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        return super().submit(_call, fn, args, kwargs)
 
 
 def _noop() -> None:
@@ -112,9 +134,10 @@ def _noop() -> None:
 def worker_pool(workers: int, initializer: Callable | None = None, initargs: tuple = (),
                 preload: Iterable[str] = ()) -> Iterator[ProcessPoolExecutor]:
     """A ProcessPoolExecutor of `workers` processes forked by the forkserver, `preload` imported there once
-    (see the module doc)."""
+    (see the module doc). An exception `initializer` raises comes back from each unit the worker would have run,
+    as that unit's own."""
     ctx = process_context(preload)
-    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_start,
+    pool = _Pool(workers, mp_context=ctx, initializer=_start,
                                initargs=(initializer, initargs, dict(os.environ)))
     try:
         with _sigint_ignored():  # every worker starts now (forkserver contexts would start them one by one later)

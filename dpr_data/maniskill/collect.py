@@ -36,18 +36,19 @@ def episode_seed(seed: int, attempt: int) -> int:
 # --- worker side ---------------------------------------------------------------------------------------
 
 _ENVS = None
-_INIT_ERROR: str | None = None
 
 
 def _init_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None:
-    """Build the worker's envs; an error is kept and raised by its first attempt, so the main process reports
-    it in one line (an initializer that raises only breaks the pool, and its message is lost)."""
-    global _INIT_ERROR, _ENVS
-    _INIT_ERROR, _ENVS = None, None  # a reused worker (a Ray session's) starts from nothing of an earlier run
+    """Build the worker's envs. An error is a ConfigError naming the task, which both engines raise from each
+    attempt the worker takes, so the main process reports it in one line."""
+    global _ENVS
+    _ENVS = None  # a reused worker (a Ray session's) starts from nothing of an earlier run
     try:
         _build_worker(cfg, lavapipe_threads)
+    except DprDataError as e:
+        raise ConfigError(str(e)) from None
     except Exception as e:  # noqa: BLE001 - any start-up failure (bad control mode, shader, policy) is reported
-        _INIT_ERROR = str(e) if isinstance(e, DprDataError) else f"{cfg.task}: {type(e).__name__}: {e}"
+        raise ConfigError(f"{cfg.task}: {type(e).__name__}: {e}") from None
 
 
 def _build_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None:
@@ -80,8 +81,6 @@ def _build_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None
 def _attempt(cfg: CollectDemosConfig, staging: Path, k: int) -> dict:
     """Plan from the attempt's seed; if the planner succeeds, render the converted rollout and stage it.
     (A policy expert acts in the recording env directly: its rollout is the trajectory.)"""
-    if _INIT_ERROR is not None:
-        raise ConfigError(_INIT_ERROR)
     seed = episode_seed(cfg.seed, k)
     record = {"attempt": k, "seed": seed, "planner_success": False, "success": False, "staged": None}
     if cfg.policy_path is not None:

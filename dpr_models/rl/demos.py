@@ -138,19 +138,19 @@ def _replay_one(env, t, until: str) -> dict | None:
 
 
 def _replay_worker_init(task: str, control_mode: str, horizon: int, robot: str | None) -> None:
-    """Build the worker's env; an error is kept and raised by its first task, so the main process reports it in
-    one line (an initializer that raises only breaks the pool, and its message is lost)."""
+    """Build the worker's env. An error is a DataError naming the task, which worker_pool raises from each of the
+    worker's tasks, so the main process reports it in one line."""
     torch.set_num_threads(1)  # one process per core
     _REPLAY.clear()
     try:
         _REPLAY["env"] = make_state_env(task, control_mode, horizon, robot)
+    except DataError:
+        raise
     except Exception as e:  # noqa: BLE001 - any start-up failure (control mode, robot, renderer) is reported
-        _REPLAY["error"] = str(e) if isinstance(e, DataError) else f"{task}: {type(e).__name__}: {e}"
+        raise DataError(f"{task}: {type(e).__name__}: {e}") from None
 
 
 def _replay_worker(trajs: list, until: str) -> list[dict | None]:
-    if "error" in _REPLAY:
-        raise DataError(_REPLAY["error"])
     return [_replay_one(_REPLAY["env"], t, until) for t in trajs]
 
 

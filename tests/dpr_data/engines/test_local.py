@@ -80,3 +80,26 @@ def test_workers_fork_from_one_forkserver_with_the_preload_and_take_the_current_
     # the environment as it is now, the same server forked every pool, and it imported the caller's dpr_data
     assert out.stdout.split() == ["True", "True", "True", "True", "('yes',", "False)", "('yes',", "False)", "True",
                                   "True"], (out.stdout, out.stderr)
+
+
+def _setup(fail: bool) -> None:
+    if fail:
+        raise ValueError("no such control mode: pd_nothing")
+
+
+def _unit(x: int) -> int:
+    return 2 * x
+
+
+def test_an_initializer_error_comes_back_from_every_unit_as_its_own_and_the_pool_stays_usable():
+    import pytest
+
+    from dpr_data.engines import task_pool
+
+    with task_pool("local", 2, initializer=_setup, initargs=(True,)) as pool:
+        futures = [pool.submit(_unit, x) for x in range(4)]
+        for f in futures:  # the message kept (concurrent.futures alone would give BrokenProcessPool without it)
+            with pytest.raises(ValueError, match="no such control mode: pd_nothing"):
+                f.result(timeout=60)
+    with task_pool("local", 2, initializer=_setup, initargs=(False,)) as pool:
+        assert [f.result(timeout=60) for f in [pool.submit(_unit, x) for x in range(4)]] == [0, 2, 4, 6]

@@ -59,6 +59,16 @@ def test_dart_demos_replay_with_their_stepped_actions_and_keep_the_experts_label
     assert d.transitions("obs") is d.obs
 
 
+def test_a_replay_worker_that_cannot_build_its_env_is_one_data_error(ms3_demos):
+    """What only the simulator refuses (a control mode the Panda lacks) fails in each replay worker: one DataError
+    naming the task and the mode, not a broken pool."""
+    from dpr_data.loaders import DataError
+    from dpr_models.rl.demos import replay_demos
+
+    with pytest.raises(DataError, match="^PickCube-v1: .*pd_bogus"):
+        replay_demos(ms3_demos, "PickCube-v1", "pd_bogus", progress=False, workers=2)
+
+
 def test_demos_replayed_to_their_end_keep_the_experts_steps_after_success(dapg_run, ms3_demos, tmp_path):
     from dpr_data.loaders import demo_trajectories
     from dpr_models.rl.demos import DemoTransitions, replay_demos
@@ -401,6 +411,14 @@ def test_runs_made_before_an_option_existed_resume_only_with_what_they_did():
     _check_resume(before_plr, now(), Path("o"))
     with pytest.raises(ValueError, match="--policy-lr 3e-05 "):
         _check_resume(before_plr, now(policy_lr=3e-5), Path("o"))
+    # defaults are compared as what they resolve to: the same network and optimiser resume either way
+    _check_resume(now(), now(policy_activation="tanh", policy_lr=3e-4), Path("o"))
+    _check_resume(now(policy_activation="tanh", policy_lr=3e-4), now(), Path("o"))
+    _check_resume(now(algo="rlpd"), now(algo="rlpd", policy_activation="relu"), Path("o"))
+    with pytest.raises(ValueError, match="--policy-activation relu "):  # auto is tanh for dapg
+        _check_resume(now(), now(policy_activation="relu"), Path("o"))
+    with pytest.raises(ValueError, match="--policy-lr 0.0001 "):
+        _check_resume(now(), now(policy_lr=1e-4), Path("o"))
 
 
 def test_reverse_curriculum_moves_a_mastered_start_back_and_resumes():
