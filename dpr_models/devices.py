@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 
 import torch
@@ -26,6 +27,25 @@ def resolve_device(name: str) -> torch.device:
             raise ValueError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
         torch.cuda.set_device(device)
     return device
+
+
+def cpu_computes_bf16() -> bool:
+    """Whether this CPU has bf16 arithmetic (AVX512-BF16 or AMX). Without it torch's CPU bf16 autocast is
+    emulated: a ResNet18 step at 64 px ran 25x slower than in float32 on an AVX2 CPU. True when torch cannot say."""
+    checks = [getattr(torch.cpu, n, None) for n in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    try:
+        return any(c() for c in checks if c is not None) or all(c is None for c in checks)
+    except RuntimeError:
+        return True
+
+
+def bf16_autocast(device: torch.device, enabled: bool, warn: bool = True):
+    """torch.autocast to bf16 on `device` (off: a no-op context); `warn` logs a warning where the CPU would
+    emulate it (see cpu_computes_bf16)."""
+    if enabled and warn and device.type == "cpu" and not cpu_computes_bf16():
+        logging.getLogger(__name__).warning("bf16 autocast on a CPU without bf16 arithmetic (AVX512-BF16 or AMX) is "
+                                            "emulated, many times slower than float32: pass --no-bf16")
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
 def to_device(batch: dict, device: torch.device) -> dict:

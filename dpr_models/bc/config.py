@@ -72,7 +72,7 @@ class BCConfig:
     seed: int = 0
     """Seeds the initialisation and the data order."""
     bf16: bool = False
-    """bf16 autocast (worth it on CUDA)."""
+    """bf16 autocast (worth it on CUDA; a CPU without bf16 arithmetic emulates it, many times slower: a warning says so)."""
     device: str = "auto"
     """cuda, cpu, or auto."""
     resume: bool = False

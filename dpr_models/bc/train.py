@@ -33,7 +33,7 @@ from ..checkpoint import (
     save_checkpoint,
     write_json_atomic,
 )
-from ..devices import resolve_device, to_device
+from ..devices import bf16_autocast, resolve_device, to_device
 from ..optim.schedules import cosine_lr
 from ..policy.policy import BCPolicy, build_policy
 from .config import RESUMABLE, BCConfig
@@ -109,7 +109,7 @@ def train(cfg: BCConfig) -> dict:
     writer = csv.DictWriter(metrics_file, METRICS)
     writer.writeheader()
     writer.writerows(kept)
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
+    autocast = bf16_autocast(device, cfg.bf16)
     row: dict = {}
     bar = tqdm(total=total, initial=step, unit="step", desc="bc", disable=not cfg.progress, dynamic_ncols=True)
     policy.train()

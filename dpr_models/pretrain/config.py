@@ -83,7 +83,8 @@ class PretrainConfig:
     seed: int = 0
     """Seeds the model initialisation and the data order."""
     bf16: bool = True
-    """bf16 autocast (CUDA and CPU)."""
+    """bf16 autocast (CUDA and CPU; on a CPU without bf16 arithmetic it is emulated and many times slower: a
+    warning says so)."""
     max_steps: int = 0
     """Stop after this many steps (0: run all epochs); the schedules still span all epochs."""
     checkpoint_every: int = 1000

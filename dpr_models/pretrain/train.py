@@ -21,7 +21,7 @@ from tqdm import tqdm
 from dpr_data.loaders import FinishViews, pair_loader, pretrain_loader
 
 from ..checkpoint import load_checkpoint, prune_checkpoints, save_checkpoint
-from ..devices import resolve_device
+from ..devices import bf16_autocast, resolve_device
 from ..global_bn import convert_to_global_bn
 from ..optim.lars import LARS
 from ..optim.schedules import cosine_lr, momentum
@@ -96,7 +96,7 @@ def train(cfg: PretrainConfig) -> dict:
     bar = tqdm(total=last_stop, initial=step, unit="step", desc=f"pretrain {cfg.method}",
                disable=not cfg.progress or rank != 0, dynamic_ncols=True)
     row: dict = {}
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
+    autocast = bf16_autocast(device, cfg.bf16, warn=rank == 0)
     t = time.perf_counter()
     while step < last_stop:
         epoch = loader.epoch

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 from pathlib import Path
 
 import pytest
@@ -19,8 +20,9 @@ def shards(shards_skip2):
 
 
 def cfg(data, out, **kw):
+    # float32: this CPU has no bf16 arithmetic, where autocast is emulated (25x slower); one test keeps bf16
     base = dict(batch_size=4, epochs=4, low_resolution=64, high_resolution=96, switch_fraction=0.5, num_workers=0,
-                checkpoint_every=2, progress=False)
+                checkpoint_every=2, progress=False, bf16=False)
     return PretrainConfig(data=data, out=out, **{**base, **kw})
 
 
@@ -57,8 +59,13 @@ def test_the_encoder_checkpoint_round_trips(shards, tmp_path):
     torch.testing.assert_close(enc(x), model.encoder.eval()(x), rtol=0, atol=0)
 
 
-def test_instance_method_and_refusing_to_overwrite(shards, tmp_path):
-    row = train(cfg(shards, tmp_path / "i", max_steps=1, method="instance"))
+def test_instance_method_under_bf16_and_refusing_to_overwrite(shards, tmp_path, caplog):
+    from dpr_models.devices import cpu_computes_bf16
+
+    with caplog.at_level("WARNING", logger="dpr_models.devices"):
+        row = train(cfg(shards, tmp_path / "i", max_steps=1, method="instance", bf16=True))
+    assert math.isfinite(row["loss"])
+    assert ("pass --no-bf16" in caplog.text) == (not cpu_computes_bf16())  # an emulated bf16 is named
     assert "loss_pix" not in row and row["loss"] == row["loss_ins"]
     with pytest.raises(ValueError, match="pass --resume"):
         train(cfg(shards, tmp_path / "i", max_steps=1, method="instance", checkpoint_every=1))
