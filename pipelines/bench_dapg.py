@@ -14,33 +14,15 @@ any RL). Prints one row per algorithm and writes WORK/curves.png (success rate a
 from __future__ import annotations
 
 import argparse
-import csv
 import shlex
 import subprocess
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tables import print_table  # noqa: E402
+from plot_runs import curve, plot_curves, print_summary, summary  # noqa: E402
 
 TARGET = 0.9
-
-
-def curve(run: Path) -> list[dict]:
-    if not (run / "metrics.csv").exists():
-        return []
-    return [r for r in csv.DictReader(open(run / "metrics.csv")) if r["success_rate"] != ""]
-
-
-def summary(name: str, rows: list[dict]) -> dict:
-    if not rows:
-        return {"approach": name, "evals": 0}
-    best = max(rows, key=lambda r: (float(r["success_rate"]), -int(r["env_steps"])))
-    hit = next((r for r in rows if float(r["success_rate"]) >= TARGET), None)
-    return {"approach": name, "evals": len(rows), "best": float(best["success_rate"]),
-            "best_steps": int(best["env_steps"]), "best_hours": float(best["seconds"]) / 3600,
-            "target_steps": int(hit["env_steps"]) if hit else None,
-            "last_steps": int(rows[-1]["env_steps"]), "last_hours": float(rows[-1]["seconds"]) / 3600}
 
 
 def main() -> None:
@@ -82,39 +64,16 @@ def main() -> None:
     rows = []
     if "dapg" in runs:
         bc = curve(runs["dapg"])[:1]
-        rows.append(summary("BC only (dapg iteration 0)", bc))
+        rows.append(summary("BC only (dapg iteration 0)", bc, TARGET))
     names = {"dapg": "DAPG (PPO + demo term)", "ppo": "PPO from scratch", "rlpd": "RLPD (SAC + demo batches + demo term)",
              "sac": "SAC from scratch"}
     for algo, run in runs.items():
-        rows.append(summary(names.get(algo, algo), curve(run)))
+        rows.append(summary(names.get(algo, algo), curve(run), TARGET))
     print(f"\n{a.task}, success rate on held-out seeds (target {TARGET:.0%})")
-    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
-    print_table(["approach", "evals", "best", "env steps at best", "hours at best", "env steps to target",
-                 "env steps run", "hours run"],
-                [[r["approach"], str(r["evals"]), fmt(r.get("best"), ".0%"), fmt(r.get("best_steps"), ","),
-                  fmt(r.get("best_hours"), ".2f"), fmt(r.get("target_steps"), ",") if r.get("evals") else "-",
-                  fmt(r.get("last_steps"), ","), fmt(r.get("last_hours"), ".2f")] for r in rows], markdown=True)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for algo, run in runs.items():
-        c = curve(run)
-        if not c:
-            continue
-        for ax, key, scale in ((axes[0], "env_steps", 1e6), (axes[1], "seconds", 3600)):
-            ax.plot([float(r[key]) / scale for r in c], [float(r["success_rate"]) for r in c], marker=".",
-                    label=names.get(algo, algo))
-    for ax, label in zip(axes, ("env steps (millions)", "wall time (hours, this machine)")):
-        ax.axhline(TARGET, color="grey", ls="--", lw=0.8)
-        ax.set(xlabel=label, ylabel="success rate (held-out seeds)", ylim=(-0.02, 1.02), title=a.task)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(a.work / "curves.png", dpi=120)
-    print(f"\ncurves: {a.work / 'curves.png'}")
+    print_summary(rows, TARGET)
+    out = plot_curves({names.get(algo, algo): curve(run) for algo, run in runs.items()}, a.work / "curves.png", a.task,
+                      TARGET)
+    print(f"\ncurves: {out}")
 
 
 if __name__ == "__main__":

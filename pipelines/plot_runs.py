@@ -1,0 +1,114 @@
+"""Learning curves of `dpr-train dapg` runs: success rate on held-out seeds against env steps and wall time,
+one line per run, and a summary table (best, where it was reached, the first evaluation at the target).
+
+    python pipelines/plot_runs.py RUN [RUN ...] [--label NAME ...] [--out curves.png] [--target 0.6] [--title T]
+
+Any run folders (a shipped expert's too: experts/PickCube-v1); bench_dapg.py draws its runs with the same code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from tables import print_table  # noqa: E402
+
+COLUMNS = ("env_steps", "seconds", "success_rate")
+
+
+def curve(run: Path) -> list[dict]:
+    """The run's evaluated iterations (metrics.csv rows with a success rate); [] before its first."""
+    if not (run / "metrics.csv").exists():
+        return []
+    with open(run / "metrics.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [k for k in COLUMNS if k not in (reader.fieldnames or [])]
+        if missing:
+            raise ValueError(f"no {', '.join(missing)} column")
+        return [r for r in reader if r["success_rate"] != ""]
+
+
+def summary(name: str, rows: list[dict], target: float) -> dict:
+    if not rows:
+        return {"approach": name, "evals": 0}
+    best = max(rows, key=lambda r: (float(r["success_rate"]), -int(r["env_steps"])))
+    hit = next((r for r in rows if float(r["success_rate"]) >= target), None)
+    return {"approach": name, "evals": len(rows), "best": float(best["success_rate"]),
+            "best_steps": int(best["env_steps"]), "best_hours": float(best["seconds"]) / 3600,
+            "target_steps": int(hit["env_steps"]) if hit else None,
+            "last_steps": int(rows[-1]["env_steps"]), "last_hours": float(rows[-1]["seconds"]) / 3600}
+
+
+def print_summary(rows: list[dict], target: float) -> None:
+    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+    print_table(["approach", "evals", "best", "env steps at best", "hours at best", f"env steps to {target:.0%}",
+                 "env steps run", "hours run"],
+                [[r["approach"], str(r["evals"]), fmt(r.get("best"), ".0%"), fmt(r.get("best_steps"), ","),
+                  fmt(r.get("best_hours"), ".2f"), fmt(r.get("target_steps"), ",") if r.get("evals") else "-",
+                  fmt(r.get("last_steps"), ","), fmt(r.get("last_hours"), ".2f")] for r in rows], markdown=True)
+
+
+def plot_curves(curves: dict[str, list[dict]], out: Path, title: str, target: float) -> Path:
+    """Success rate against env steps (left) and hours (right), one line per named curve; written to `out`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for name, c in curves.items():
+        if not c:
+            continue
+        for ax, key, scale in ((axes[0], "env_steps", 1e6), (axes[1], "seconds", 3600)):
+            ax.plot([float(r[key]) / scale for r in c], [float(r["success_rate"]) for r in c], marker=".", label=name)
+    for ax, label in zip(axes, ("env steps (millions)", "wall time (hours, this machine)")):
+        ax.axhline(target, color="grey", ls="--", lw=0.8)
+        ax.set(xlabel=label, ylabel="success rate (held-out seeds)", ylim=(-0.02, 1.02), title=title)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("runs", nargs="+", type=Path, help="dpr-train dapg run folders")
+    ap.add_argument("--label", nargs="+", help="a name per run (default: the folder's name)")
+    ap.add_argument("--out", type=Path, default=Path("curves.png"))
+    ap.add_argument("--target", type=float, default=0.9, help="the dashed line, and the table's 'env steps to' column")
+    ap.add_argument("--title", help="default: the runs' task")
+    a = ap.parse_args(argv)
+    labels = a.label or [r.name for r in a.runs]
+    if len(labels) != len(a.runs):
+        ap.error(f"--label: {len(labels)} names for {len(a.runs)} runs")
+    curves, tasks = {}, set()
+    for run, name in zip(a.runs, labels):
+        if not (run / "metrics.csv").is_file():
+            print(f"plot_runs: error: {run}: no metrics.csv (not a dpr-train dapg run folder)", file=sys.stderr)
+            return 1
+        try:
+            curves[name] = curve(run)
+            [float(r[k]) for r in curves[name] for k in COLUMNS]
+        except (KeyError, ValueError, csv.Error) as e:
+            print(f"plot_runs: error: {run / 'metrics.csv'}: not a dapg metrics file ({type(e).__name__}: {e})",
+                  file=sys.stderr)
+            return 1
+        cfg = run / "config.json"
+        if cfg.is_file():
+            import json
+
+            tasks.add(json.loads(cfg.read_text()).get("task"))
+    print_summary([summary(n, c, a.target) for n, c in curves.items()], a.target)
+    title = a.title or ", ".join(sorted(t for t in tasks if t)) or "runs"
+    print(f"\ncurves: {plot_curves(curves, a.out, title, a.target)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

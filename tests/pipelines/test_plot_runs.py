@@ -1,0 +1,62 @@
+"""pipelines/plot_runs.py on the shipped PickCube-v1 expert's run, as a user runs it."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+import subprocess
+import sys
+
+import pytest
+from PIL import Image
+
+from tests.conftest import REPO
+
+SCRIPT = REPO / "pipelines" / "plot_runs.py"
+EXPERT = REPO / "experts" / "PickCube-v1"
+
+
+def plot(*args, cwd=None):
+    return subprocess.run([sys.executable, SCRIPT, *map(str, args)], capture_output=True, text=True, cwd=cwd)
+
+
+def test_the_table_and_plot_follow_the_runs_metrics(tmp_path):
+    if not (EXPERT / "metrics.csv").is_file():
+        pytest.skip(f"no shipped expert at {EXPERT}")
+    evals = [r for r in csv.DictReader(open(EXPERT / "metrics.csv")) if r["success_rate"]]
+    best = max(evals, key=lambda r: (float(r["success_rate"]), -int(r["env_steps"])))
+    first = next(r for r in evals if float(r["success_rate"]) >= 0.9)
+    # a second run: the same, cut after its third evaluation (its last evaluated row is then the third)
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    rows = list(csv.DictReader(open(EXPERT / "metrics.csv")))
+    keep = [r for r in rows if int(r["iteration"]) <= int(evals[2]["iteration"])]
+    with open(cut / "metrics.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, rows[0].keys())
+        w.writeheader()
+        w.writerows(keep)
+    out = tmp_path / "png" / "curves.png"
+    r = plot(EXPERT, cut, "--label", "expert", "cut", "--out", out, "--target", "0.9")
+    assert r.returncode == 0, r.stderr
+    table = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+             for line in r.stdout.splitlines() if line.startswith("| ") and "---" not in line}
+    assert table["expert"][:3] == [str(len(evals)), f"{float(best['success_rate']):.0%}", f"{int(best['env_steps']):,}"]
+    assert table["expert"][4] == f"{int(first['env_steps']):,}"
+    assert table["cut"][0] == "3" and table["cut"][5] == f"{int(evals[2]['env_steps']):,}"
+    with Image.open(out) as im:
+        assert im.size[0] > 1000 and im.size[1] > 400
+
+
+def test_a_folder_that_is_not_a_run_and_a_foreign_csv_are_one_line(tmp_path):
+    r = plot(tmp_path / "nothing", "--out", tmp_path / "c.png")
+    assert r.returncode == 1 and r.stderr.strip() == f"plot_runs: error: {tmp_path / 'nothing'}: no metrics.csv " \
+                                                     "(not a dpr-train dapg run folder)", r.stderr
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "metrics.csv").write_text("epoch,loss\n1,0.5\n")
+    r = plot(tmp_path / "other", "--out", tmp_path / "c.png")
+    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "other/metrics.csv: not a dapg metrics file" in r.stderr and not (tmp_path / "c.png").exists()
+    if (EXPERT / "metrics.csv").is_file():
+        shutil.copytree(EXPERT, tmp_path / "e", ignore=shutil.ignore_patterns("checkpoints", "dataset"))
+        r = plot(tmp_path / "e", "--label", "a", "b")
+        assert r.returncode == 2 and "--label: 2 names for 1 runs" in r.stderr
