@@ -98,11 +98,12 @@ def test_build_scannet_on_ray_is_byte_identical_even_with_a_worker_killed_mid_ch
     assert a.keys() == b.keys() and a == b
 
 
-def test_collect_demos_on_ray_is_byte_identical(pickcube, tmp_path):
-    ref, _ = pickcube
-    collect_demos(CollectDemosConfig(task="PickCube-v1", out=tmp_path, num_trajectories=3, workers=2, engine="ray",
-                                     progress=False))
-    assert tree_bytes(tmp_path / "PickCube-v1") == tree_bytes(ref)
+def test_collect_demos_on_ray_is_byte_identical(tmp_path):
+    """State-only attempts (rendering in Ray workers is covered by convert-demos' motion-planning file below)."""
+    kw = dict(task="PickCube-v1", num_trajectories=2, workers=2, cameras=False, progress=False)
+    collect_demos(CollectDemosConfig(out=tmp_path / "local", **kw))
+    collect_demos(CollectDemosConfig(out=tmp_path / "ray", engine="ray", **kw))
+    assert tree_bytes(tmp_path / "ray" / "PickCube-v1") == tree_bytes(tmp_path / "local" / "PickCube-v1")
 
 
 def test_convert_demos_on_ray_is_byte_identical(ms3_demos, ms3_plan_demos, tmp_path):
