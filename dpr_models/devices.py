@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import platform
 
 import torch
 
@@ -30,11 +31,15 @@ def resolve_device(name: str) -> torch.device:
 
 
 def cpu_computes_bf16() -> bool:
-    """Whether this CPU has bf16 arithmetic (AVX512-BF16 or AMX). Without it torch's CPU bf16 autocast is
-    emulated: a ResNet18 step at 64 px ran 25x slower than in float32 on an AVX2 CPU. True when torch cannot say."""
+    """Whether this CPU has bf16 arithmetic (x86: AVX512-BF16 or AMX). Without it torch's CPU bf16 autocast is
+    emulated: a ResNet18 step at 64 px ran 25x slower than in float32 on an AVX2 CPU. True where torch cannot
+    say (another architecture, or a torch without these checks)."""
+    if platform.machine().lower() not in ("x86_64", "amd64", "i386", "i686"):
+        return True
     checks = [getattr(torch.cpu, n, None) for n in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    checks = [c for c in checks if c is not None]
     try:
-        return any(c() for c in checks if c is not None) or all(c is None for c in checks)
+        return not checks or any(c() for c in checks)
     except RuntimeError:
         return True
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import sys
 from pathlib import Path
 
@@ -20,7 +21,8 @@ COLUMNS = ("env_steps", "seconds", "success_rate")
 
 
 def curve(run: Path) -> list[dict]:
-    """The run's evaluated iterations (metrics.csv rows with a success rate); [] before its first."""
+    """The run's evaluated iterations (metrics.csv rows with a success rate); [] before its first. A running run's
+    half-written last row is left out."""
     if not (run / "metrics.csv").exists():
         return []
     with open(run / "metrics.csv", newline="") as f:
@@ -28,7 +30,7 @@ def curve(run: Path) -> list[dict]:
         missing = [k for k in COLUMNS if k not in (reader.fieldnames or [])]
         if missing:
             raise ValueError(f"no {', '.join(missing)} column")
-        return [r for r in reader if r["success_rate"] != ""]
+        return [r for r in reader if r["success_rate"] not in ("", None)]  # None: a row being written, skipped
 
 
 def summary(name: str, rows: list[dict], target: float) -> dict:
@@ -87,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     labels = a.label or [r.name for r in a.runs]
     if len(labels) != len(a.runs):
         ap.error(f"--label: {len(labels)} names for {len(a.runs)} runs")
+    if len(set(labels)) != len(labels):
+        ap.error(f"two runs named alike ({', '.join(labels)}): give each a --label")
     curves, tasks = {}, set()
     for run, name in zip(a.runs, labels):
         if not (run / "metrics.csv").is_file():
@@ -94,18 +98,17 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         try:
             curves[name] = curve(run)
-            [float(r[k]) for r in curves[name] for k in COLUMNS]
-        except (KeyError, ValueError, csv.Error) as e:
+            [(int(r["env_steps"]), float(r["seconds"]), float(r["success_rate"])) for r in curves[name]]
+        except (KeyError, TypeError, ValueError, csv.Error) as e:  # TypeError: a short (half-written) row
             print(f"plot_runs: error: {run / 'metrics.csv'}: not a dapg metrics file ({type(e).__name__}: {e})",
                   file=sys.stderr)
             return 1
-        cfg = run / "config.json"
-        if cfg.is_file():
-            import json
-
-            tasks.add(json.loads(cfg.read_text()).get("task"))
+        try:
+            tasks.add(json.loads((run / "config.json").read_text()).get("task"))
+        except (OSError, ValueError, AttributeError):  # the title is then the runs' names
+            pass
     print_summary([summary(n, c, a.target) for n, c in curves.items()], a.target)
-    title = a.title or ", ".join(sorted(t for t in tasks if t)) or "runs"
+    title = a.title or ", ".join(sorted(t for t in tasks if isinstance(t, str))) or ", ".join(labels)
     print(f"\ncurves: {plot_curves(curves, a.out, title, a.target)}")
     return 0
 

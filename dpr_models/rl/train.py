@@ -147,6 +147,7 @@ def _load(path: Path, hint: str = "") -> dict[str, torch.Tensor]:
 # What a run made before an option existed did, as that option's value: such a run resumes only with it.
 LEGACY = {"demo_resets": 0.0, "demo_reset_mode": "uniform", "demo_horizon_ratio": 0.0, "demo_horizon_min": 0,
           "demo_reset_trajectories": 0, "demo_until": "success", "policy_activation": "auto", "value_warmup": 0, "policy_lr": 0.0}
+RESOLVED = ("policy_activation", "policy_lr")  # compared as they resolve (_comparable)
 REPLAY_OPTIONS = ("task", "demos", "control_mode", "demo_until")  # what shapes RUN/demos.safetensors
 DEMO_RESET_OPTIONS = ("demo_reset_mode", "demo_horizon_ratio", "demo_horizon_min", "reverse_step", "reverse_threshold",
                       "reverse_window", "demo_reset_trajectories")
@@ -170,10 +171,13 @@ def _comparable(cfg: dict) -> dict:
 def _check_resume(saved: dict, now: dict, where: Path, only: tuple[str, ...] | None = None) -> None:
     """Options that must match on --resume (the run folder itself may have moved: `out` is not compared); `only`:
     just these."""
+    raw = {k: ({**LEGACY, **saved}.get(k), {**LEGACY, **now}.get(k)) for k in RESOLVED}
     saved, now = _comparable(saved), _comparable(now)
     if only is not None:
         saved = {k: v for k, v in saved.items() if k in only}
-    changed = resume_mismatch(saved, now, RESUMABLE, paths=("demos",))
+    # an option given alike that resolves apart follows another (--algo, --lr), which is named itself
+    resumable = (*RESUMABLE, *(k for k, (a, b) in raw.items() if a == b))
+    changed = resume_mismatch(saved, now, resumable, paths=("demos",))
     if changed:
         raise ValueError(f"{where}: --resume with changed options ({'; '.join(changed)}); rerun with the run's options "
                          "or choose another --out")

@@ -60,3 +60,14 @@ def test_a_folder_that_is_not_a_run_and_a_foreign_csv_are_one_line(tmp_path):
         shutil.copytree(EXPERT, tmp_path / "e", ignore=shutil.ignore_patterns("checkpoints", "dataset"))
         r = plot(tmp_path / "e", "--label", "a", "b")
         assert r.returncode == 2 and "--label: 2 names for 1 runs" in r.stderr
+        r = plot(tmp_path / "e", tmp_path / "e", "--out", tmp_path / "c.png")
+        assert r.returncode == 2 and "two runs named alike" in r.stderr
+        before = plot(tmp_path / "e", "--out", tmp_path / "c.png").stdout
+        with open(tmp_path / "e" / "metrics.csv", "a") as f:  # a running run's row, cut short as it is written
+            f.write("200,800000,1.")
+        r = plot(tmp_path / "e", "--out", tmp_path / "c.png")
+        assert r.returncode == 0 and r.stdout == before, r.stderr
+        with open(tmp_path / "e" / "metrics.csv", "a") as f:  # a whole row that is not numbers
+            f.write("0,0,0,0,0,0,0.5\nx,y,z,0,0,0,0.5\n")
+        r = plot(tmp_path / "e", "--out", tmp_path / "c.png")
+        assert r.returncode == 1 and "e/metrics.csv: not a dapg metrics file" in r.stderr, r.stderr

@@ -91,7 +91,7 @@ def _unit(x: int) -> int:
     return 2 * x
 
 
-def test_an_initializer_error_comes_back_from_every_unit_as_its_own_and_the_pool_stays_usable():
+def test_an_initializer_error_comes_back_from_every_unit_as_its_own_and_a_later_pool_starts_clean():
     import pytest
 
     from dpr_data.engines import task_pool

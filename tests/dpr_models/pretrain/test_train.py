@@ -20,7 +20,7 @@ def shards(shards_skip2):
 
 
 def cfg(data, out, **kw):
-    # float32: this CPU has no bf16 arithmetic, where autocast is emulated (25x slower); one test keeps bf16
+    # float32: on a CPU without bf16 arithmetic autocast is emulated (25x slower on an AVX2 one); one test keeps bf16
     base = dict(batch_size=4, epochs=4, low_resolution=64, high_resolution=96, switch_fraction=0.5, num_workers=0,
                 checkpoint_every=2, progress=False, bf16=False)
     return PretrainConfig(data=data, out=out, **{**base, **kw})

@@ -419,6 +419,10 @@ def test_runs_made_before_an_option_existed_resume_only_with_what_they_did():
         _check_resume(now(), now(policy_activation="relu"), Path("o"))
     with pytest.raises(ValueError, match="--policy-lr 0.0001 "):
         _check_resume(now(), now(policy_lr=1e-4), Path("o"))
+    with pytest.raises(ValueError) as e:  # what resolves apart only through another option is not named
+        _check_resume(now(), now(lr=1e-4, algo="rlpd"), Path("o"))
+    assert "--lr 0.0001 " in str(e.value) and "--algo rlpd " in str(e.value)
+    assert "policy" not in str(e.value)
 
 
 def test_reverse_curriculum_moves_a_mastered_start_back_and_resumes():
