@@ -13,6 +13,18 @@ ON_POLICY = ("dapg", "ppo")  # the same PPO code; ppo has the demo term off
 RESUMABLE = ("total_env_steps", "eval_every", "eval_episodes", "eval_workers", "progress", "resume", "keep_checkpoints")
 
 
+def resolve_activation(policy_activation: str, algo: str) -> str:
+    """`auto`: tanh for the on-policy algorithms (PPO's network), relu for the off-policy ones (RLPD's)."""
+    if policy_activation != "auto":
+        return policy_activation
+    return "tanh" if algo in ON_POLICY else "relu"
+
+
+def resolve_policy_lr(policy_lr: float, lr: float) -> float:
+    """0: the policy learns at --lr."""
+    return policy_lr or lr
+
+
 @dataclass(frozen=True)
 class RLConfig:
     """Train a state-based expert with demo-augmented RL on ManiSkill (DAPG, or RLPD off-policy), from demos."""
@@ -213,14 +225,12 @@ class RLConfig:
     @property
     def activation(self) -> str:
         """The policy's activation, resolved: tanh or relu."""
-        if self.policy_activation != "auto":
-            return self.policy_activation
-        return "tanh" if self.on_policy else "relu"
+        return resolve_activation(self.policy_activation, self.algo)
 
     @property
     def actor_lr(self) -> float:
         """The policy's learning rate, resolved."""
-        return self.policy_lr or self.lr
+        return resolve_policy_lr(self.policy_lr, self.lr)
 
     @property
     def online_norm(self) -> bool:

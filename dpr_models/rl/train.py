@@ -40,7 +40,7 @@ from ..checkpoint import (
 )
 from ..devices import resolve_device
 from . import ppo
-from .config import ON_POLICY, RESUMABLE, RLConfig
+from .config import RESUMABLE, RLConfig, resolve_activation, resolve_policy_lr
 from .curriculum import ReverseCurriculum
 from .demos import DemoTransitions, check_demos, replay_demos
 from .envs import ROBOT, DemoStarts, make_envs
@@ -154,13 +154,14 @@ DEMO_RESET_OPTIONS = ("demo_reset_mode", "demo_horizon_ratio", "demo_horizon_min
 
 
 def _comparable(cfg: dict) -> dict:
+    """`cfg` as --resume compares it: LEGACY filled in, the defaults that stand for another option's value
+    resolved (`auto` and an explicit `tanh` are the same PPO network, a --policy-lr of 0 and one equal to --lr
+    the same optimiser), the options that change nothing left out."""
     cfg = {**LEGACY, **cfg}
-    # the defaults that stand for another option's value, resolved (RLConfig.activation, .actor_lr): `auto` and an
-    # explicit `tanh` are the same PPO network, a --policy-lr of 0 and one equal to --lr the same optimiser
-    if cfg["policy_activation"] == "auto" and "algo" in cfg:
-        cfg["policy_activation"] = "tanh" if cfg["algo"] in ON_POLICY else "relu"
-    if not cfg["policy_lr"] and "lr" in cfg:
-        cfg["policy_lr"] = cfg["lr"]
+    if "algo" in cfg:
+        cfg["policy_activation"] = resolve_activation(cfg["policy_activation"], cfg["algo"])
+    if "lr" in cfg:
+        cfg["policy_lr"] = resolve_policy_lr(cfg["policy_lr"], cfg["lr"])
     if not cfg["demo_resets"]:  # without demo resets their other options change nothing
         cfg = {k: v for k, v in cfg.items() if k not in DEMO_RESET_OPTIONS}
     elif not cfg["demo_horizon_ratio"]:  # nor the shortest time limit without time limits
