@@ -137,11 +137,13 @@ def _collect(cfg: CollectDemosConfig) -> Manifest:
     from .runtime import check_task
 
     check_task(cfg.task)
+    expert_success = None
     if cfg.policy_path is not None:
         from .experts.policy import check_compatible, load_expert
 
-        check_compatible(load_expert(cfg.policy_path, cfg.expert_name), cfg.task, cfg.control_mode, cfg.image_size, cfg.depth,
-                         cfg.shader, cfg.expert, cfg.cameras)
+        expert = load_expert(cfg.policy_path, cfg.expert_name)
+        check_compatible(expert, cfg.task, cfg.control_mode, cfg.image_size, cfg.depth, cfg.shader, cfg.expert, cfg.cameras)
+        expert_success = getattr(expert, "success_rate", None)
     else:
         from .experts.motion_planning import solutions
 
@@ -155,7 +157,7 @@ def _collect(cfg: CollectDemosConfig) -> Manifest:
     staging = out / STAGING
     write_manifest(out, Manifest(kind=KIND, config=cfg.output_config()))  # the options, so a rerun resumes
     done = _staged_records(staging)
-    N, cap = cfg.num_trajectories, cfg.attempts_cap
+    N, cap = cfg.num_trajectories, cfg.attempts_cap_for(expert_success)
 
     def selected() -> list[dict] | None:
         """The first N successes, once every attempt before the N-th success is done."""

@@ -3,6 +3,7 @@ h5py or torch). Both write the same BC shards through the same output options (`
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -80,7 +81,8 @@ class CollectDemosConfig(DemosOutput):
     seed: int = 0
     """Seeds the attempts' episode seeds and the 8/1/1 split."""
     max_attempts: int = 0
-    """Give up after this many attempts (0: 2 * N + 10 for the planner, 3 * N for a saved policy)."""
+    """Give up after this many attempts (0: 2 * N + 10 for the planner, 3 * N for a saved policy, or 2 * N / p for
+    an expert whose run records a held-out success rate p below 2/3)."""
     action_noise: float = 0.0
     """DART-style demos that show corrections: the recording env steps the expert's arm action plus Gaussian noise of
     this std (in the control mode's normalised units, [-1, 1]); each sample's action.npy keeps the expert's own action
@@ -132,9 +134,22 @@ class CollectDemosConfig(DemosOutput):
 
     @property
     def attempts_cap(self) -> int:
+        return self.attempts_cap_for(None)
+
+    def attempts_cap_for(self, success_rate: float | None) -> int:
+        """The attempt cap for an expert whose measured held-out success rate is `success_rate` (None: unknown).
+
+        A weak expert (p < 2/3) gets 2 * N / p: twice the attempts it needs on average, so N successes are all
+        but certain (the number needed is negative-binomial: its std is sqrt(N (1 - p)) / p, a few percent of
+        the mean at N = 1000), and a cap never stops it short of what its own evaluation promised."""
+        N = self.num_trajectories
         if self.max_attempts:
             return self.max_attempts
-        return 3 * self.num_trajectories if self.policy_path is not None else 2 * self.num_trajectories + 10
+        if self.policy_path is None:
+            return 2 * N + 10
+        if success_rate is not None and 0 < success_rate < 2 / 3:
+            return max(3 * N, math.ceil(2 * N / success_rate))
+        return 3 * N
 
 
 @dataclass(frozen=True)

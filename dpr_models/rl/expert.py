@@ -46,6 +46,17 @@ def load_state_policy(checkpoint: Path, device: str | torch.device = "cpu") -> t
     return policy.to(device).eval(), cfg
 
 
+def evaluated_success(checkpoint: Path) -> float | None:
+    """The held-out success rate a run measured for this checkpoint (its state.json names the best evaluation so
+    far: this checkpoint's own when it is the best), or None where it was never evaluated."""
+    try:
+        state = json.loads((checkpoint / "state.json").read_text())
+        best = state["best"]
+        return float(best["success_rate"]) if best and best["iteration"] == state["iteration"] else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 class StateExpert:
     """Acts with a state policy: the recording env's state observation in, a (a,) action out."""
 
@@ -62,6 +73,7 @@ class StateExpert:
             raise ValueError(f"{self.checkpoint}: an {cfg.get('algo')} run" + (f"; load it as {other}:PATH" if other else ""))
         self.task, self.control_mode, self.algo = cfg["task"], cfg["control_mode"], cfg["algo"]
         self.obs_dim, self.action_dim = int(cfg["obs_dim"]), int(cfg["act_dim"])
+        self.success_rate = evaluated_success(self.checkpoint)
 
     def act(self, obs, env) -> np.ndarray:
         s = state_obs(env)

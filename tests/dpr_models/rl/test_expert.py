@@ -14,6 +14,7 @@ from dpr_data.errors import ConfigError
 from dpr_data.maniskill.collect import CollectDemosConfig, CollectFailed, collect_demos
 from dpr_data.maniskill.experts.policy import check_compatible, load_expert
 from dpr_models.rl.expert import StateExpert
+from tests.conftest import REPO
 
 
 def test_entry_points_load_the_run_under_its_own_family(dapg_run):
@@ -29,6 +30,26 @@ def test_entry_points_load_the_run_under_its_own_family(dapg_run):
         check_compatible(expert, "PickCube-v1", "pd_joint_pos", 128, False, "minimal", "x")
     with pytest.raises(ConfigError, match="load it as dapg:PATH"):
         load_expert(dapg_run, "rlpd")
+
+
+def test_a_weak_expert_gets_the_attempts_its_measured_success_rate_needs(dapg_run, tmp_path):
+    shipped = load_expert(REPO / "experts" / "PickCube-v1", "dapg")
+    assert shipped.success_rate == json.loads((REPO / "experts" / "PickCube-v1" / "eval.json").read_text())["success_rate"]
+    weak = tmp_path / "weak"
+    shutil.copytree(dapg_run, weak, symlinks=True)
+    state = (weak / "checkpoints" / "best").resolve() / "state.json"
+    s = json.loads(state.read_text())
+    s["best"] = dict(s["best"] or {}, iteration=s["iteration"], success_rate=0.2)  # as if evaluated at 20%
+    state.write_text(json.dumps(s))
+    assert load_expert(weak, "dapg").success_rate == 0.2
+    cfg = CollectDemosConfig(task="PickCube-v1", out=tmp_path / "out", expert=f"dapg:{weak}", num_trajectories=1,
+                             max_episode_steps=2, cameras=False, progress=False)
+    assert (cfg.attempts_cap_for(None), cfg.attempts_cap_for(0.2), cfg.attempts_cap_for(0.9)) == (3, 10, 3)
+    with pytest.raises(CollectFailed, match="succeeded 0 times in 10 attempts"):
+        collect_demos(cfg)  # 2 x N / p attempts, not 3 x N: the cap came from the run's own evaluation
+    s["best"]["iteration"] = s["iteration"] - 1  # the rate of another checkpoint says nothing of this one
+    state.write_text(json.dumps(s))
+    assert load_expert(weak, "dapg").success_rate is None
 
 
 def test_state_of_a_rendering_env_is_the_state_env_observation():
