@@ -32,6 +32,8 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 
+from ..errors import DprDataError
+
 SIMULATOR = "dpr_data.maniskill.preload"  # ManiSkill's tasks, under the environment runtime.prepare() sets
 
 _PRELOAD: set[str] = set()
@@ -128,6 +130,20 @@ class _Pool(ProcessPoolExecutor):
 
 def _noop() -> None:
     return None
+
+
+@contextmanager
+def startup_errors(what: str, error: type[Exception]) -> Iterator[None]:
+    """Around a worker initializer's work: a failure to start (a bad control mode, renderer, checkpoint) becomes
+    one line the main process can print. A DprDataError passes as it is; anything else is raised as
+    `error`("WHAT: Type: first line of the message"), its chain dropped (worker_pool and Ray raise it from each unit)."""
+    try:
+        yield
+    except DprDataError:
+        raise
+    except Exception as e:  # noqa: BLE001 - any start-up failure is reported, as one line
+        first = next(iter(str(e).splitlines()), "")  # a driver's or simulator's message may run to many lines
+        raise error(f"{what}: {type(e).__name__}: {first}") from None
 
 
 @contextmanager

@@ -14,7 +14,8 @@ Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware,
     location(path_or_url)   one canonical spelling of a folder or URL (what --resume compares)
     worker_pool(n, initializer, initargs, preload=())   worker processes forked by a forkserver that imported
         `preload` once (SIMULATOR: ManiSkill); Ctrl-C ends them quietly. process_context(modules), adopt_environment(env):
-        the same for other process starters (RL env processes)
+        the same for other process starters (RL env processes); startup_errors(what, error): an initializer's
+        failure as one line
 """
 
 from ..errors import DprDataError as DataError  # what a bad path or manifest raises, for callers to report
@@ -27,7 +28,7 @@ _WHERE = {
     "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardLoader": ".stream",
     "ray_dataset": ".ray_data", "decode_sample": ".ray_data",
     "worker_pool": "..engines.local", "process_context": "..engines.local", "adopt_environment": "..engines.local",
-    "SIMULATOR": "..engines.local",
+    "startup_errors": "..engines.local", "SIMULATOR": "..engines.local",
     "DemoTrajectories": ".trajectories", "DemoTrajectory": ".trajectories", "demo_trajectories": ".trajectories", "demo_info": ".trajectories",
 }
 

@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..engines import UnitLost, engine_session, run_units, task_pool
-from ..engines.local import SIMULATOR
+from ..engines.local import SIMULATOR, startup_errors
 from ..errors import ConfigError, DprDataError, OutputError
 from ..shards.manifest import Manifest, write_json_atomic, write_manifest
 from ..shards.output_dir import begin_output, commit_output
@@ -43,12 +43,8 @@ def _init_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None:
     attempt the worker takes, so the main process reports it in one line."""
     global _ENVS
     _ENVS = None  # a reused worker (a Ray session's) starts from nothing of an earlier run
-    try:
+    with startup_errors(cfg.task, ConfigError):  # a bad control mode, shader or policy
         _build_worker(cfg, lavapipe_threads)
-    except DprDataError as e:
-        raise ConfigError(str(e)) from None
-    except Exception as e:  # noqa: BLE001 - any start-up failure (bad control mode, shader, policy) is reported
-        raise ConfigError(f"{cfg.task}: {type(e).__name__}: {e}") from None
 
 
 def _build_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None:

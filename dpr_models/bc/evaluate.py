@@ -28,7 +28,7 @@ import torch
 from safetensors.torch import load_file
 from tqdm import tqdm
 
-from dpr_data.loaders import SIMULATOR, OnlineObservations, check_action_size, worker_pool
+from dpr_data.loaders import SIMULATOR, DataError, OnlineObservations, check_action_size, startup_errors, worker_pool
 
 from ..checkpoint import resolve_run_checkpoint
 from ..devices import resolve_device, to_device
@@ -121,9 +121,10 @@ _WORKER: dict = {}
 def _init_worker(checkpoint: str, demos: str, depth: bool, max_steps: int) -> None:
     os.environ["LP_NUM_THREADS"] = "1"  # one process per core: lavapipe would oversubscribe
     torch.set_num_threads(1)
-    policy, _ = load_policy(checkpoint)
-    obs = OnlineObservations(demos, depth=depth)
-    _WORKER.update(policy=policy, obs=obs, env=obs.make_env(max_steps or None))
+    with startup_errors(checkpoint, DataError):  # reported from each unit: one line, not BrokenProcessPool
+        policy, _ = load_policy(checkpoint)
+        obs = OnlineObservations(demos, depth=depth)
+        _WORKER.update(policy=policy, obs=obs, env=obs.make_env(max_steps or None))
 
 
 def _worker_run(seeds: list[int], record: list[int]) -> tuple[list[dict], dict[int, list]]:

@@ -18,7 +18,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from dpr_data.loaders import DataError, demo_info, demo_trajectories
+from dpr_data.loaders import DataError, demo_info, demo_trajectories, startup_errors
 
 from .envs import make_state_env, state_obs
 
@@ -142,12 +142,8 @@ def _replay_worker_init(task: str, control_mode: str, horizon: int, robot: str |
     worker's tasks, so the main process reports it in one line."""
     torch.set_num_threads(1)  # one process per core
     _REPLAY.clear()
-    try:
+    with startup_errors(task, DataError):  # a bad control mode, robot or renderer
         _REPLAY["env"] = make_state_env(task, control_mode, horizon, robot)
-    except DataError:
-        raise
-    except Exception as e:  # noqa: BLE001 - any start-up failure (control mode, robot, renderer) is reported
-        raise DataError(f"{task}: {type(e).__name__}: {e}") from None
 
 
 def _replay_worker(trajs: list, until: str) -> list[dict | None]:

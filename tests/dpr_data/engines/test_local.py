@@ -103,3 +103,28 @@ def test_an_initializer_error_comes_back_from_every_unit_as_its_own_and_a_later_
                 f.result(timeout=60)
     with task_pool("local", 2, initializer=_setup, initargs=(False,)) as pool:
         assert [f.result(timeout=60) for f in [pool.submit(_unit, x) for x in range(4)]] == [0, 2, 4, 6]
+
+
+def _setup_reported(error: str) -> None:
+    from dpr_data.engines.local import startup_errors
+    from dpr_data.errors import ConfigError, SourceError
+
+    with startup_errors("PickCube-v1", ConfigError):
+        if error == "runtime":
+            raise RuntimeError("Vulkan device lost\nsecond line of a driver's message")
+        raise SourceError("demos/manifest.json: not JSON")
+
+
+def test_startup_errors_make_any_start_up_failure_one_line_and_keep_ours_as_they_are():
+    import pytest
+
+    from dpr_data.engines.local import worker_pool
+    from dpr_data.errors import ConfigError, SourceError
+
+    with worker_pool(1, initializer=_setup_reported, initargs=("runtime",)) as pool:
+        with pytest.raises(ConfigError, match=r"^PickCube-v1: RuntimeError: Vulkan device lost") as e:
+            pool.submit(_unit, 1).result(timeout=60)
+    assert "\n" not in str(e.value)  # the first line of a many-line message
+    with worker_pool(1, initializer=_setup_reported, initargs=("ours",)) as pool:
+        with pytest.raises(SourceError, match=r"^demos/manifest.json: not JSON$"):
+            pool.submit(_unit, 1).result(timeout=60)

@@ -115,3 +115,16 @@ def test_resume_from_another_working_directory_and_refusing_other_demos(run, dem
     assert main(["bc", "--demos", str(other), *args[1:]]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--demos" in err[0] and "the run has" in err[0]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_an_env_that_cannot_start_is_one_line_in_the_main_process_or_the_workers(run, demos, tmp_path, workers):
+    bad = tmp_path / "demos"
+    shutil.copytree(demos, bad)
+    m = json.loads((bad / "manifest.json").read_text())
+    m["control_mode"] = "pd_bogus"  # readable, but no env can be made in it: fails where the envs start
+    (bad / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DprDataError, match="pd_bogus") as e:
+        evaluate_checkpoint(run / "checkpoints" / "last", bad, EvalOptions(episodes=2, max_episode_steps=2,
+                                                                           workers=workers), "cpu", None, False)
+    assert "\n" not in str(e.value)
