@@ -81,8 +81,8 @@ class CollectDemosConfig(DemosOutput):
     seed: int = 0
     """Seeds the attempts' episode seeds and the 8/1/1 split."""
     max_attempts: int = 0
-    """Give up after this many attempts (0: 2 * N + 10 for the planner, 3 * N for a saved policy, or 2 * N / p for
-    an expert whose run records a held-out success rate p below 2/3)."""
+    """Give up after this many attempts (0: 2 * N + 10 for the planner; 3 * N / p for a saved policy whose run
+    measured a held-out success rate p, 3 * N for one that did not)."""
     action_noise: float = 0.0
     """DART-style demos that show corrections: the recording env steps the expert's arm action plus Gaussian noise of
     this std (in the control mode's normalised units, [-1, 1]); each sample's action.npy keeps the expert's own action
@@ -139,17 +139,16 @@ class CollectDemosConfig(DemosOutput):
     def attempts_cap_for(self, success_rate: float | None) -> int:
         """The attempt cap for an expert whose measured held-out success rate is `success_rate` (None: unknown).
 
-        A weak expert (p < 2/3) gets 2 * N / p: twice the attempts it needs on average, so N successes are all
-        but certain (the number needed is negative-binomial: its std is sqrt(N (1 - p)) / p, a few percent of
-        the mean at N = 1000), and a cap never stops it short of what its own evaluation promised."""
+        A saved policy gets 3 * N / p: three times the attempts its measured rate needs on average. The rate is
+        the best of a run's evaluations (selected, so optimistic: the true rate may be half of it), and the
+        attempts needed are negative-binomial, their std sqrt(N (1 - p)) / p only a few percent of the mean at
+        N = 1000; so a weak expert still delivers N, and a broken one is still stopped."""
         N = self.num_trajectories
         if self.max_attempts:
             return self.max_attempts
         if self.policy_path is None:
             return 2 * N + 10
-        if success_rate is not None and 0 < success_rate < 2 / 3:
-            return max(3 * N, math.ceil(2 * N / success_rate))
-        return 3 * N
+        return math.ceil(3 * N / success_rate) if success_rate else 3 * N
 
 
 @dataclass(frozen=True)

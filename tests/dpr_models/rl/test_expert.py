@@ -44,9 +44,9 @@ def test_a_weak_expert_gets_the_attempts_its_measured_success_rate_needs(dapg_ru
     assert load_expert(weak, "dapg").success_rate == 0.2
     cfg = CollectDemosConfig(task="PickCube-v1", out=tmp_path / "out", expert=f"dapg:{weak}", num_trajectories=1,
                              max_episode_steps=2, cameras=False, progress=False)
-    assert (cfg.attempts_cap_for(None), cfg.attempts_cap_for(0.2), cfg.attempts_cap_for(0.9)) == (3, 10, 3)
-    with pytest.raises(CollectFailed, match="succeeded 0 times in 10 attempts"):
-        collect_demos(cfg)  # 2 x N / p attempts, not 3 x N: the cap came from the run's own evaluation
+    assert (cfg.attempts_cap_for(None), cfg.attempts_cap_for(0.0), cfg.attempts_cap_for(0.2)) == (3, 3, 15)
+    with pytest.raises(CollectFailed, match="succeeded 0 times in 15 attempts"):
+        collect_demos(cfg)  # 3 x N / p attempts, not 3 x N: the cap came from the run's own evaluation
     s["best"]["iteration"] = s["iteration"] - 1  # the rate of another checkpoint says nothing of this one
     state.write_text(json.dumps(s))
     assert load_expert(weak, "dapg").success_rate is None
