@@ -136,14 +136,14 @@ def _noop() -> None:
 def startup_errors(what: str, error: type[Exception]) -> Iterator[None]:
     """Around a worker initializer's work: a failure to start (a bad control mode, renderer, checkpoint) becomes
     one line the main process can print. A DprDataError passes as it is; anything else is raised as
-    `error`("WHAT: Type: first line of the message"), its chain dropped (worker_pool and Ray raise it from each unit)."""
+    `error`("WHAT: Type: the message's first non-blank line"), its chain dropped (worker_pool and Ray raise it from each unit)."""
     try:
         yield
     except DprDataError:
         raise
     except Exception as e:  # noqa: BLE001 - any start-up failure is reported, as one line
-        first = next(iter(str(e).splitlines()), "")  # a driver's or simulator's message may run to many lines
-        raise error(f"{what}: {type(e).__name__}: {first}") from None
+        first = next((line.strip() for line in str(e).splitlines() if line.strip()), "")  # a driver's may run on
+        raise error(f"{what}: {type(e).__name__}" + (f": {first}" if first else "")) from None
 
 
 @contextmanager

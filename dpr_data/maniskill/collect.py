@@ -39,8 +39,8 @@ _ENVS = None
 
 
 def _init_worker(cfg: CollectDemosConfig, lavapipe_threads: int | None) -> None:
-    """Build the worker's envs. An error is a ConfigError naming the task, which both engines raise from each
-    attempt the worker takes, so the main process reports it in one line."""
+    """Build the worker's envs. An error is one line (ours as it is, any other a ConfigError naming the task),
+    which both engines raise from each attempt the worker takes, for the main process to report."""
     global _ENVS
     _ENVS = None  # a reused worker (a Ray session's) starts from nothing of an earlier run
     with startup_errors(cfg.task, ConfigError):  # a bad control mode, shader or policy
@@ -125,26 +125,31 @@ class CollectFailed(DprDataError):
 
 
 def collect_demos(cfg: CollectDemosConfig) -> Manifest:
-    with engine_session(cfg.engine, min(cfg.workers, cfg.attempts_cap), cfg.ray_address):  # before OUT is touched
-        return _collect(cfg)
+    cap = _preflight(cfg)
+    with engine_session(cfg.engine, min(cfg.workers, cap), cfg.ray_address):  # before OUT is touched
+        return _collect(cfg, cap)
 
 
-def _collect(cfg: CollectDemosConfig) -> Manifest:
+def _preflight(cfg: CollectDemosConfig) -> int:
+    """The task and the expert checked before anything starts or is written; returns the attempt cap (a saved
+    expert's from its evaluated success rate)."""
     from .runtime import check_task
 
     check_task(cfg.task)
-    expert_success = None
-    if cfg.policy_path is not None:
-        from .experts.policy import check_compatible, load_expert
-
-        expert = load_expert(cfg.policy_path, cfg.expert_name)
-        check_compatible(expert, cfg.task, cfg.control_mode, cfg.image_size, cfg.depth, cfg.shader, cfg.expert, cfg.cameras)
-        expert_success = getattr(expert, "success_rate", None)
-    else:
+    if cfg.policy_path is None:
         from .experts.motion_planning import solutions
 
         if cfg.task not in solutions():
             raise ConfigError(f"--expert motion-planning has no solution for {cfg.task} (it has: {', '.join(solutions())})")
+        return cfg.attempts_cap()
+    from .experts.policy import check_compatible, load_expert
+
+    expert = load_expert(cfg.policy_path, cfg.expert_name)  # in the workers only from here on
+    check_compatible(expert, cfg.task, cfg.control_mode, cfg.image_size, cfg.depth, cfg.shader, cfg.expert, cfg.cameras)
+    return cfg.attempts_cap(getattr(expert, "success_rate", None))
+
+
+def _collect(cfg: CollectDemosConfig, cap: int) -> Manifest:
     final = as_path(cfg.out, OutputError) / cfg.task  # a folder, or a URL published to when complete
     old, out = begin_output(final, KIND, cfg.output_config(), cfg.overwrite, clear_task_output)  # out: final or staging
     if old is not None and old.complete:
@@ -153,7 +158,7 @@ def _collect(cfg: CollectDemosConfig) -> Manifest:
     staging = out / STAGING
     write_manifest(out, Manifest(kind=KIND, config=cfg.output_config()))  # the options, so a rerun resumes
     done = _staged_records(staging)
-    N, cap = cfg.num_trajectories, cfg.attempts_cap_for(expert_success)
+    N = cfg.num_trajectories
 
     def selected() -> list[dict] | None:
         """The first N successes, once every attempt before the N-th success is done."""

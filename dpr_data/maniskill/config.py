@@ -81,8 +81,8 @@ class CollectDemosConfig(DemosOutput):
     seed: int = 0
     """Seeds the attempts' episode seeds and the 8/1/1 split."""
     max_attempts: int = 0
-    """Give up after this many attempts (0: 2 * N + 10 for the planner; 3 * N / p for a saved policy whose run
-    measured a held-out success rate p, 3 * N for one that did not)."""
+    """Give up after this many attempts (0: 2 * N + 10 for the planner; 3 * N / p, at most 100 * N, for a saved
+    policy whose run evaluated it at a success rate p; 3 * N for one that was not)."""
     action_noise: float = 0.0
     """DART-style demos that show corrections: the recording env steps the expert's arm action plus Gaussian noise of
     this std (in the control mode's normalised units, [-1, 1]); each sample's action.npy keeps the expert's own action
@@ -132,23 +132,21 @@ class CollectDemosConfig(DemosOutput):
     def expert_name(self) -> str:
         return self.expert.partition(":")[0]
 
-    @property
-    def attempts_cap(self) -> int:
-        return self.attempts_cap_for(None)
+    def attempts_cap(self, success_rate: float | None = None) -> int:
+        """The attempt cap for an expert whose evaluated success rate is `success_rate` (None: unknown).
 
-    def attempts_cap_for(self, success_rate: float | None) -> int:
-        """The attempt cap for an expert whose measured held-out success rate is `success_rate` (None: unknown).
-
-        A saved policy gets 3 * N / p: three times the attempts its measured rate needs on average. The rate is
-        the best of a run's evaluations (selected, so optimistic: the true rate may be half of it), and the
+        A saved policy gets 3 * N / p: three times the attempts its rate needs on average. The rate is its run's
+        best evaluation (selected among several, so optimistic: the true rate may be half of it), and the
         attempts needed are negative-binomial, their std sqrt(N (1 - p)) / p only a few percent of the mean at
-        N = 1000; so a weak expert still delivers N, and a broken one is still stopped."""
+        N = 1000; so a weak expert still delivers N. A rate that is not a number in (0, 1] counts as unknown
+        (3 * N), and the cap stays below 100 * N, so a broken expert is still stopped."""
         N = self.num_trajectories
         if self.max_attempts:
             return self.max_attempts
         if self.policy_path is None:
             return 2 * N + 10
-        return math.ceil(3 * N / success_rate) if success_rate else 3 * N
+        known = isinstance(success_rate, (int, float)) and 0 < success_rate <= 1  # NaN fails both comparisons
+        return min(math.ceil(3 * N / success_rate), 100 * N) if known else 3 * N
 
 
 @dataclass(frozen=True)

@@ -121,7 +121,7 @@ _WORKER: dict = {}
 def _init_worker(checkpoint: str, demos: str, depth: bool, max_steps: int) -> None:
     os.environ["LP_NUM_THREADS"] = "1"  # one process per core: lavapipe would oversubscribe
     torch.set_num_threads(1)
-    with startup_errors(checkpoint, DataError):  # reported from each unit: one line, not BrokenProcessPool
+    with startup_errors(demos, DataError):  # the checkpoint loaded in the main process: the env or demos failed
         policy, _ = load_policy(checkpoint)
         obs = OnlineObservations(demos, depth=depth)
         _WORKER.update(policy=policy, obs=obs, env=obs.make_env(max_steps or None))
@@ -143,8 +143,9 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike,
     bar = tqdm(total=len(seeds), unit="episode", desc=f"eval {obs.task}", disable=not progress, dynamic_ncols=True)
     if opts.sim_backend == "physx_cuda" or opts.workers == 1:
         dev = resolve_device(device) if opts.sim_backend == "physx_cuda" else torch.device("cpu")  # as the workers do
-        env = obs.make_env(opts.max_episode_steps or None, num_envs=len(seeds) if opts.sim_backend == "physx_cuda" else 1,
-                           sim_backend=opts.sim_backend)
+        with startup_errors(str(demos), DataError):  # as a worker's: one line
+            env = obs.make_env(opts.max_episode_steps or None,
+                               num_envs=len(seeds) if opts.sim_backend == "physx_cuda" else 1, sim_backend=opts.sim_backend)
         threads = torch.get_num_threads()
         if dev.type == "cpu":
             torch.set_num_threads(1)  # as in the worker processes: the same floats, so the same episodes

@@ -47,8 +47,8 @@ def load_state_policy(checkpoint: Path, device: str | torch.device = "cpu") -> t
 
 
 def evaluated_success(checkpoint: Path) -> float | None:
-    """The held-out success rate a run measured for this checkpoint (its state.json names the best evaluation so
-    far: this checkpoint's own when it is the best), or None where it was never evaluated."""
+    """The success rate the run's evaluation gave this checkpoint (on seeds held out from the demos; its state.json
+    names the best evaluation so far, this checkpoint's own when it is the best), or None where none did."""
     try:
         state = json.loads((checkpoint / "state.json").read_text())
         best = state["best"]

@@ -11,8 +11,8 @@ state experts of `dpr-train dapg`); `--expert NAME:PATH` calls loader NAME with 
     cameras: list[str]       the views it reads (a subset of the env's; empty for a state expert)
     depth: bool              whether it reads depth (the recording env then renders rgbd)
     action_dim: int          (optional) the width of its actions, checked against the recording env's up front
-    success_rate: float      (optional) its measured success rate on held-out seeds, or None: a default
-                             --max-attempts allows for it (see CollectDemosConfig.attempts_cap_for)
+    success_rate: float      (optional) its evaluated success rate in (0, 1], or None: the default
+                             --max-attempts allows for it (see CollectDemosConfig.attempts_cap)
     act(obs, env) -> (a,)    one action from the env's raw (batched) observation (a state expert reads the
                              simulator's state from `env` instead)
 

@@ -111,7 +111,9 @@ def _setup_reported(error: str) -> None:
 
     with startup_errors("PickCube-v1", ConfigError):
         if error == "runtime":
-            raise RuntimeError("Vulkan device lost\nsecond line of a driver's message")
+            raise RuntimeError("\n  Vulkan device lost\nsecond line of a driver's message")
+        if error == "bare":
+            raise RuntimeError()
         raise SourceError("demos/manifest.json: not JSON")
 
 
@@ -125,6 +127,9 @@ def test_startup_errors_make_any_start_up_failure_one_line_and_keep_ours_as_they
         with pytest.raises(ConfigError, match=r"^PickCube-v1: RuntimeError: Vulkan device lost") as e:
             pool.submit(_unit, 1).result(timeout=60)
     assert "\n" not in str(e.value)  # the first line of a many-line message
+    with worker_pool(1, initializer=_setup_reported, initargs=("bare",)) as pool:
+        with pytest.raises(ConfigError, match=r"^PickCube-v1: RuntimeError$"):
+            pool.submit(_unit, 1).result(timeout=60)
     with worker_pool(1, initializer=_setup_reported, initargs=("ours",)) as pool:
         with pytest.raises(SourceError, match=r"^demos/manifest.json: not JSON$"):
             pool.submit(_unit, 1).result(timeout=60)

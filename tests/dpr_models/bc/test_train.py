@@ -119,6 +119,8 @@ def test_resume_from_another_working_directory_and_refusing_other_demos(run, dem
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_an_env_that_cannot_start_is_one_line_in_the_main_process_or_the_workers(run, demos, tmp_path, workers):
+    """A regression guard over both paths (the simulator's refusal is already ours: runtime.make_env's ConfigError;
+    a foreign error's one line is tested on worker_pool itself, tests/dpr_data/engines/test_local.py)."""
     bad = tmp_path / "demos"
     shutil.copytree(demos, bad)
     m = json.loads((bad / "manifest.json").read_text())

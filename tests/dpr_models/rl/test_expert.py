@@ -44,7 +44,8 @@ def test_a_weak_expert_gets_the_attempts_its_measured_success_rate_needs(dapg_ru
     assert load_expert(weak, "dapg").success_rate == 0.2
     cfg = CollectDemosConfig(task="PickCube-v1", out=tmp_path / "out", expert=f"dapg:{weak}", num_trajectories=1,
                              max_episode_steps=2, cameras=False, progress=False)
-    assert (cfg.attempts_cap_for(None), cfg.attempts_cap_for(0.0), cfg.attempts_cap_for(0.2)) == (3, 3, 15)
+    caps = [cfg.attempts_cap(p) for p in (None, 0.0, 0.2, 1e-6, float("nan"), 96, -0.5, "0.5")]
+    assert caps == [3, 3, 15, 100, 3, 3, 3, 3]  # 3 x N / p, at most 100 x N; a rate that is no rate: unknown
     with pytest.raises(CollectFailed, match="succeeded 0 times in 15 attempts"):
         collect_demos(cfg)  # 3 x N / p attempts, not 3 x N: the cap came from the run's own evaluation
     s["best"]["iteration"] = s["iteration"] - 1  # the rate of another checkpoint says nothing of this one
@@ -83,7 +84,7 @@ def test_collection_with_a_dapg_expert_records_attempts_and_bad_runs_are_one_lin
     records = [json.loads(p.read_text()) for p in (tmp_path / "out" / "PickCube-v1" / ".staging").glob("attempt-*.json")]
     assert len(records) == 2 and not any(r["success"] for r in records)
     assert CollectDemosConfig(task="PickCube-v1", out=tmp_path, expert=f"dapg:{dapg_run}",
-                              num_trajectories=5).attempts_cap == 15  # 3 x N for a saved policy
+                              num_trajectories=5).attempts_cap() == 15  # 3 x N for a saved policy never evaluated
     broken = tmp_path / "broken"
     shutil.copytree(dapg_run, broken, symlinks=True)
     (broken / "checkpoints" / "best").resolve().joinpath("config.json").unlink()

@@ -45,18 +45,23 @@ def test_shipped_config_is_the_readme_command(expert):
     assert (expert / "checkpoints" / "best" / "policy.safetensors").is_file() and best["success_rate"] > 0
 
 
-@pytest.mark.parametrize("expert", SHIPPED, ids=lambda p: p.name)
+# PickCube's expert in make test; the others (weaker and slower: more rendered attempts, longer ones) in make test-slow
+COLLECTED = [pytest.param(p, marks=() if p.name == "PickCube-v1" else pytest.mark.slow, id=p.name) for p in SHIPPED]
+
+
+@pytest.mark.parametrize("expert", COLLECTED)
 def test_collect_with_the_shipped_expert_keeps_successful_trajectories(expert, tmp_path):
     from dpr_data.loaders import demo_trajectories
     from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
     from dpr_models.rl.expert import family as family_of
 
     family = family_of(json.loads((expert / "config.json").read_text())["algo"])
+    horizon = json.loads((expert / "config.json").read_text())["max_episode_steps"]  # the expert's own
     m = collect_demos(CollectDemosConfig(task=expert.name, out=tmp_path, expert=f"{family}:{expert}", num_trajectories=3,
-                                         image_size=32, max_episode_steps=100, progress=False))
+                                         image_size=32, max_episode_steps=horizon, progress=False))
     extra = m.model_extra
     assert extra["trajectories"] == 3 and extra["expert"] == f"{family}:{expert}" and extra["attempts"] >= 3
     assert extra["success_rate"] == 3 / extra["attempts"]
     demos = demo_trajectories(tmp_path / expert.name, "train")
     assert demos.control_mode == "pd_ee_delta_pose" and all(t.success for t in demos.trajectories)
-    assert all(len(t.actions) < 100 for t in demos.trajectories)  # each ends at its first success
+    assert all(len(t.actions) < horizon for t in demos.trajectories)  # each ends at its first success
