@@ -25,8 +25,8 @@ def readme_command(task: str) -> list[str]:
     return shlex.split(lines[0])[2:]
 
 
-def test_pickcube_is_shipped():
-    assert REPO / "experts" / "PickCube-v1" in SHIPPED
+def test_the_rigid_task_experts_are_shipped():
+    assert {REPO / "experts" / t for t in ("PickCube-v1", "StackCube-v1")} <= set(SHIPPED)
 
 
 @pytest.mark.parametrize("expert", SHIPPED, ids=lambda p: p.name)
