@@ -5,7 +5,7 @@
 
 - PickCube-v1 1000 and StackCube-v1 1000 trajectories by the state experts shipped in experts/<task>/ (the
   paper's data came from DAPG experts; see the README for how ours were trained and how well each succeeds:
-  a weaker expert takes more attempts, up to 3 x N / its held-out success rate), or by ManiSkill's motion
+  a weaker expert may take more attempts: up to 3 x N / the success rate its run evaluated), or by ManiSkill's motion
   planner with --motion-planning or where no expert is shipped.
 - PickSingleYCB-v1 6500, when the YCB assets are in MS_ASSET_DIR and an expert is given (--ycb-expert
   dapg:RUN, rlpd:RUN or policy:PATH: ManiSkill 3.0.1 ships no motion-planning solution for it); otherwise
