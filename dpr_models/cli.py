@@ -78,8 +78,11 @@ def run(cmd) -> int:
                                   progress=cmd.progress)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(res, indent=1))
+        at_end = ("episodes ended at their first success: success_once is all there is"
+                  if res["success_at_end"] is None else f"at end {res['success_at_end']:.0%}")
         print(f"{out}: {res['task']} success rate {res['success_rate']:.0%} ({res['success_rate_metric']}; "
-              f"at end {res['success_at_end']:.0%}) over {res['episodes']} episodes")
+              f"{at_end}) over {res['episodes']} episodes from {res['seed_set']} seeds, "
+              f"{res['env_steps_per_s']:.1f} env steps/s")
         return 0
     if isinstance(cmd, GradcamConfig):
         from .gradcam import run_gradcam

@@ -12,6 +12,7 @@ Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware,
     check_action_size(env, n, where)   a policy's action width against an env's, before any rollout
     ray_dataset(path, split)   a split as a Ray Data dataset, rows decoded by our decoders (the `.[ray]` extra)
     location(path_or_url)   one canonical spelling of a folder or URL (what --resume compares)
+    ShardRoot(path_or_url)   a build's folder or URL: its manifest(), its files read by relative path
     worker_pool(n, initializer, initargs, preload=())   worker processes forked by a forkserver that imported
         `preload` once (SIMULATOR: ManiSkill); Ctrl-C ends them quietly. process_context(modules), adopt_environment(env):
         the same for other process starters (RL env processes); startup_errors(what, error): an initializer's
@@ -25,7 +26,7 @@ from ..errors import DprDataError as DataError  # what a bad path or manifest ra
 _WHERE = {
     "bc_loader": ".bc", "check_has_images": ".bc", "DecodeError": "..shards.decode", "decode_member": "..shards.decode", "FinishViews": ".device",
     "OnlineObservations": ".online", "check_action_size": ".online", "check_task": ".online",
-    "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardLoader": ".stream",
+    "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardRoot": ".root", "ShardLoader": ".stream",
     "ray_dataset": ".ray_data", "decode_sample": ".ray_data",
     "worker_pool": "..engines.local", "process_context": "..engines.local", "adopt_environment": "..engines.local",
     "startup_errors": "..engines.local", "SIMULATOR": "..engines.local",

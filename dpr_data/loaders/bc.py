@@ -11,14 +11,20 @@ With normalize=True, proprio groups, goal (as goal_pos) and action are standardi
 stats.json ((x - mean) / std; a constant dimension keeps std 1); `loader.transform.unnormalize_action(a)`
 inverts it for the policy's outputs. With depth=True (demos recorded with --depth) images get a fourth
 channel: each view's depth in metres over DEPTH_RANGE_M, clipped to [0, 1], then (x - 0.5) / 0.25, stacked
-like the RGB (the RGBD-fusion baseline's input). `loader.transform.spec()` gives the shapes a policy needs.
-The same transform turns live simulator observations into the same tensors (see online.py).
+like the RGB (the RGBD-fusion baseline's input). With shift=P (the train split's augmentation) each view is
+padded by P pixels (its border repeated) and cropped back at a random offset, independently per view and per
+sample, its depth with it: DrQ's random shift (4 px at 84 px there). With features=F (a mapping from sample key
+to an array: a frozen encoder's cached output) a batch carries `features` (B, ...) float32 from F in place of
+`images`, which are not decoded. `loader.transform.spec()` gives the shapes a
+policy needs. The same transform, without the shift, turns live simulator observations into the same tensors
+(see online.py).
 """
 
 from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping
 
 import cv2
 import numpy as np
@@ -48,13 +54,28 @@ def check_has_images(manifest_extra: dict, root) -> None:
                            "policy (collect the demos with their cameras; state experts train on it with dpr-train dapg)")
 
 
+def random_shift(view: np.ndarray, pad: int, dy: int, dx: int) -> np.ndarray:
+    """(H, W[, C]) -> the same shape: padded by `pad` (edge pixels repeated), cropped at offset (dy, dx) in
+    [0, 2 * pad]; (pad, pad) gives the view back."""
+    h, w = view.shape[:2]
+    padded = np.pad(view, ((pad, pad), (pad, pad)) + ((0, 0),) * (view.ndim - 2), mode="edge")
+    return padded[dy:dy + h, dx:dx + w]
+
+
 class BCTransform:
-    def __init__(self, manifest_extra: dict, stats: dict | None, depth: bool = False):
+    def __init__(self, manifest_extra: dict, stats: dict | None, depth: bool = False, shift: int = 0,
+                 features: Mapping[str, np.ndarray] | None = None):
         self.cameras = list(manifest_extra["cameras"])
         self.groups = [(g["name"], g["start"], g["stop"]) for g in manifest_extra["proprio_groups"]]
         self.action_dim = int(manifest_extra["action_dim"])
         self.image_size = int(manifest_extra["image_size"]) if self.cameras else None  # None: a state-only build
         self.depth = depth
+        if shift < 0 or (self.image_size and shift >= self.image_size):
+            raise ValueError(f"shift must be in [0, {self.image_size}) pixels, got {shift}")
+        self.shift = shift
+        if features is not None and shift:
+            raise ValueError("cached features see each image as it is: they cannot be shifted (shift=0)")
+        self.features = features
         self.stats = stats
         if stats is not None:
             self.norm = {name: _ms(stats["proprio"][name]) for name, _, _ in self.groups}
@@ -75,6 +96,13 @@ class BCTransform:
                 "action_dim": self.action_dim, "in_channels": 4 if self.depth else 3,
                 "image": [self.image_size * len(self.cameras), self.image_size], "cameras": self.cameras}
 
+    def image_identity(self) -> dict:
+        """What decides the images a policy sees from a dataset's pixels (a feature cache's key): cameras and their
+        order, size, depth, the normalisation."""
+        return {"cameras": self.cameras, "image_size": self.image_size, "depth": self.depth,
+                "mean": MEAN.reshape(-1).tolist(), "std": STD.reshape(-1).tolist(), "depth_range_m": DEPTH_RANGE_M,
+                "layout": "views stacked along the height"}
+
     def encode(self, views: list[np.ndarray], flat_proprio: np.ndarray, goal: np.ndarray,
                depths: list[np.ndarray] | None = None) -> dict:
         """One step's arrays -> the policy's inputs: views (H, W, 3) uint8 in camera order, flat proprio (D,),
@@ -86,6 +114,11 @@ class BCTransform:
             d = [cv2.resize(x, v.shape[1::-1], interpolation=cv2.INTER_NEAREST) for x, v in zip(depths, views)]
             d = np.clip(np.concatenate(d, axis=0).astype(np.float32) / (1000.0 * DEPTH_RANGE_M), 0.0, 1.0)
             img = np.concatenate([img, ((d - 0.5) / 0.25)[..., None]], axis=2)
+        proprio, goal = self.normalized_state(flat_proprio, goal)
+        return {"images": np.ascontiguousarray(img.transpose(2, 0, 1)), "proprio": proprio, "goal": goal}
+
+    def normalized_state(self, flat_proprio: np.ndarray, goal: np.ndarray) -> tuple[dict, np.ndarray]:
+        """Flat proprio (D,) and goal (g,) -> ({group: (d,)}, (g,)) float32, standardised with the stats."""
         flat = np.asarray(flat_proprio, np.float32)
         proprio = {name: flat[a:b] for name, a, b in self.groups}
         goal = np.asarray(goal, np.float32)
@@ -93,27 +126,50 @@ class BCTransform:
             proprio = {k: (v - self.norm[k][0]) / self.norm[k][1] for k, v in proprio.items()}
             if "goal_pos" in self.norm and goal.shape == self.norm["goal_pos"][0].shape:
                 goal = (goal - self.norm["goal_pos"][0]) / self.norm["goal_pos"][1]
-        return {"images": np.ascontiguousarray(img.transpose(2, 0, 1)), "proprio": proprio, "goal": goal}
+        return proprio, goal
 
     def __call__(self, key: str, members: dict[str, bytes], rng: np.random.Generator) -> dict:
+        if self.features is not None:
+            return {"key": key, "features": self._features(key), **self._state(members)}
         names = [f"{cam}.png" for cam in self.cameras] + ([f"{cam}.depth.png" for cam in self.cameras] if self.depth else [])
         for name in names:
             if name not in members:
                 raise DecodeError(f"missing member .{name}" + (" (collect the demos with --depth)" if "depth" in name else ""))
         views = [decode_member("png", members[f"{cam}.png"]) for cam in self.cameras]
         depths = [decode_member("depth.png", members[f"{cam}.depth.png"]) for cam in self.cameras] if self.depth else None
+        if self.shift:
+            offsets = rng.integers(0, 2 * self.shift + 1, size=(len(views), 2))
+            views = [random_shift(v, self.shift, *o) for v, o in zip(views, offsets)]
+            if depths is not None:
+                depths = [random_shift(d, self.shift, *o) for d, o in zip(depths, offsets)]
         out = self.encode(views, decode_member("npy", members["proprio.npy"]),
                           decode_member("npy", members["goal.npy"]), depths)
+        return {"key": key, **out, "action": self._action(members)}
+
+    def _action(self, members: dict[str, bytes]) -> np.ndarray:
         action = decode_member("npy", members["action.npy"]).astype(np.float32)
         if self.stats is not None:
             action = (action - self.action_norm[0]) / self.action_norm[1]
-        return {"key": key, **out, "action": action}
+        return action
+
+    def _features(self, key: str) -> np.ndarray:
+        try:
+            return self.features[key]
+        except KeyError:
+            raise DecodeError(f"sample {key} is not in the feature cache") from None
+
+    def _state(self, members: dict[str, bytes]) -> dict:
+        """proprio, goal and action of one step, as __call__ gives them with the images."""
+        proprio, goal = self.normalized_state(decode_member("npy", members["proprio.npy"]),
+                                              decode_member("npy", members["goal.npy"]))
+        return {"proprio": proprio, "goal": goal, "action": self._action(members)}
 
 
 def collate(samples: list[dict]) -> dict:
+    pixels = "features" if "features" in samples[0] else "images"
     return {
         "key": [s["key"] for s in samples],
-        "images": torch.from_numpy(np.stack([s["images"] for s in samples])),
+        pixels: torch.from_numpy(np.stack([s[pixels] for s in samples])),
         "proprio": {k: torch.from_numpy(np.stack([s["proprio"][k] for s in samples])) for k in samples[0]["proprio"]},
         "goal": torch.from_numpy(np.stack([s["goal"] for s in samples])),
         "action": torch.from_numpy(np.stack([s["action"] for s in samples])),
@@ -134,9 +190,11 @@ def read_stats(root: str | os.PathLike | ShardRoot) -> dict:
 
 
 def bc_loader(path: str | os.PathLike, split: str = "train", *, batch_size: int, seed: int = 0, num_workers: int = 0,
-              normalize: bool = True, depth: bool = False, **kwargs) -> ShardLoader:
+              normalize: bool = True, depth: bool = False, shift: int = 0,
+              features: Mapping[str, np.ndarray] | None = None, **kwargs) -> ShardLoader:
     """A resumable, DDP-aware loader of BC batches from OUT/<task>, a local folder or an fsspec URL (see the
-    module doc)."""
+    module doc; shift: the random-shift augmentation's pad in pixels, 0 for none; features: cached encoder
+    outputs by sample key, batched in place of the images)."""
     root = ShardRoot(path)
     loader = ShardLoader(root, split, None, collate, batch_size=batch_size, seed=seed, num_workers=num_workers,
                          kind="maniskill-demos", **kwargs)
@@ -144,5 +202,5 @@ def bc_loader(path: str | os.PathLike, split: str = "train", *, batch_size: int,
     check_has_images(loader.manifest.model_extra, root)
     if depth and not loader.manifest.model_extra.get("depth"):
         raise ValueError(f"{root}: demos recorded without depth (collect or convert them with --depth)")
-    loader.transform = BCTransform(loader.manifest.model_extra, stats, depth)
+    loader.transform = BCTransform(loader.manifest.model_extra, stats, depth, shift, features)
     return loader

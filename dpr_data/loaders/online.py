@@ -91,8 +91,7 @@ class OnlineObservations:
         from ..maniskill.runtime import make_env
 
         check_has_images(self.extra, self.root)  # the BC policies' env renders the dataset's cameras
-        cfg = self.extra.get("config", {})
-        steps = max_episode_steps or int(self.extra.get("max_episode_steps") or cfg.get("max_episode_steps") or 300)
+        steps = self.horizon(max_episode_steps)
         size = int(self.extra["image_size"])
         shader = self.shader
         kwargs = dict(num_envs=num_envs, sim_backend=sim_backend, max_episode_steps=steps,
@@ -104,6 +103,11 @@ class OnlineObservations:
         env = make_env(self.task, **kwargs)
         env.unwrapped.dpr_max_steps = steps
         return env
+
+    def horizon(self, max_episode_steps: int | None = None) -> int:
+        """An episode's step limit: max_episode_steps, else the demos' recording limit."""
+        cfg = self.extra.get("config", {})
+        return max_episode_steps or int(self.extra.get("max_episode_steps") or cfg.get("max_episode_steps") or 300)
 
     def max_steps(self, env) -> int:
         return int(env.unwrapped.dpr_max_steps)

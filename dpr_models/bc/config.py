@@ -23,9 +23,17 @@ class EvalOptions:
     """Env processes on the CPU simulator (one env each)."""
     max_episode_steps: int = 0
     """Horizon of an episode (0: the demos' max_episode_steps). Episodes run the whole horizon, as ManiSkill's
-    baselines evaluate: success_once and success_at_end are both reported."""
+    baselines evaluate (success_once and success_at_end are both reported), unless --end-at-success."""
+    end_at_success: bool = False
+    """End each episode at its first success (ManiSkill 2's protocol, the paper's): success_once is then all there
+    is (success_at_end is not measured), and evaluation takes fewer env steps. The success rate is the same."""
     eval_seed: int = 0
     """Base of the evaluation seeds (the same base gives every method the same episodes)."""
+    seeds: Literal["held-out", "train"] = "held-out"
+    """held-out: seeds no demo started from (OnlineObservations.eval_seeds); train: the train demos' own start seeds
+    (the first --episodes of them), to tell closed-loop drift from a broken pipeline: a policy that fails from the
+    very scenes it was trained on has not learnt them, one that succeeds there but not on held-out seeds generalises
+    poorly."""
     sim_backend: Literal["physx_cpu", "physx_cuda"] = "physx_cpu"
     """physx_cpu: `workers` processes of one env; physx_cuda: all episodes as one batch of GPU envs."""
     save_videos: int = 0
@@ -42,7 +50,9 @@ class EvalOptions:
 
 
 # what a --resume may change: how the run executes, not what it computes
-RESUMABLE = ("resume", "progress", "device", "num_workers", "evaluation", "eval_every")
+RESUMABLE = ("resume", "progress", "device", "num_workers", "evaluation", "eval_every", "cache_features",
+             "feature_cache")
+SHIFT = 4  # --random-shift's default with a trained encoder (pixels)
 
 
 @dataclass(frozen=True)
@@ -61,6 +71,15 @@ class BCConfig:
     """Epochs between online evaluations (the paper: 40); the last epoch is always evaluated. 0: never."""
     batch_size: int = 64
     """Steps per batch."""
+    random_shift: int | None = None
+    """Image augmentation of the train split: each camera view padded by this many pixels (edge repeated) and
+    cropped back at a random offset, per view and sample (DrQ's random shift). 0: none. Default: 4 with a trained
+    encoder, 0 with a frozen one (whose features are then cached)."""
+    cache_features: bool = True
+    """A frozen encoder without --random-shift: compute its features once per (demos, encoder, image transform)
+    and train on them (the encoder then never runs in training). --no-cache-features runs it at every step."""
+    feature_cache: Path | None = None
+    """Folder of the feature caches (default: $DPR_FEATURE_CACHE, else ~/.cache/dpr/features)."""
     lr: float = 3e-4
     """Peak learning rate (AdamW), cosine to --final-lr over the run."""
     final_lr: float = 1e-5
@@ -86,6 +105,20 @@ class BCConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.eval_every < 0:
             raise ValueError(f"--eval-every must be >= 0, got {self.eval_every}")
+        if self.random_shift is not None and self.random_shift < 0:
+            raise ValueError(f"--random-shift must be >= 0 pixels, got {self.random_shift}")
+
+    @property
+    def shift(self) -> int:
+        """--random-shift as resolved (its default depends on whether the encoder trains)."""
+        if self.random_shift is not None:
+            return self.random_shift
+        return 0 if self.policy.frozen else SHIFT
+
+    @property
+    def cached(self) -> bool:
+        """Train on cached features of the frozen encoder (it then never runs in training)."""
+        return self.policy.frozen and self.cache_features and self.shift == 0
 
     def evaluates(self, epoch: int) -> bool:
         """Is there an online evaluation after epoch `epoch` (0-based)?"""
@@ -98,6 +131,7 @@ class BCConfig:
         from dpr_data.loaders import location
 
         d["policy"] = self.policy.to_json()
+        d["random_shift"] = self.shift
         return {k: location(v) if isinstance(v, Path) else v for k, v in d.items()}
 
 

@@ -1,12 +1,15 @@
 """Online evaluation of a BC checkpoint in the ManiSkill env its demos were recorded in.
 
 Every episode starts from a seed of `OnlineObservations.eval_seeds` (never a seed of the demos, the same
-list for every method evaluated on a dataset) and runs the whole horizon, as ManiSkill's baselines evaluate
+list for every method evaluated on a dataset; with seeds="train", from the train demos' own seeds) and runs the whole horizon, as ManiSkill's baselines evaluate
 (terminations ignored), so both of ManiSkill's rates are measured:
   success_once     the task was solved at some step: the paper-comparable rate (ManiSkill 2, which the paper
                    used, ended an evaluation episode at the first success), reported as `success_rate`
   success_at_end   solved at the last step
-Also per episode: return (sum of the env's rewards), first_success_step (-1 if never) and steps.
+With end_at_success (ManiSkill 2's protocol) an episode ends at its first success instead: success_once is the
+same per seed (the steps before it are the same), success_at_end is not measured (None), and `episode_end` says
+so. Also per episode: return (sum of the env's rewards over its steps), first_success_step (-1 if never) and
+steps.
 
 CPU simulator: `workers` processes, one env each, seeds dealt round-robin (results are per seed, so they do
 not depend on the number of workers; the policy runs on the CPU there, one thread, in every process).
@@ -46,7 +49,7 @@ def load_policy(checkpoint: str | os.PathLike, device: str | torch.device = "cpu
     try:
         cfg = json.loads((ckpt / "config.json").read_text())
         spec = cfg["spec"]
-        pcfg = PolicyConfig.from_json({**cfg["policy"], "encoder": "scratch"})  # the weights are in the checkpoint
+        pcfg = PolicyConfig.from_json({**cfg["policy"], "encoder": "random"})  # the weights are in the checkpoint
     except (OSError, KeyError, ValueError, TypeError) as e:
         raise ValueError(f"{ckpt}: not a bc checkpoint ({e})") from None
     policy = BCPolicy(pcfg, spec)
@@ -76,8 +79,11 @@ def write_video(path: Path, frames: list[np.ndarray], fmt: str, fps: int = 20) -
 
 
 def run_episodes(policy: BCPolicy, obs: OnlineObservations, env, seeds: list[int], device: torch.device,
-                 record: set[int] = frozenset(), bar: tqdm | None = None) -> tuple[list[dict], dict[int, list]]:
-    """Roll the policy out from each seed (a batch of len(seeds) envs when the env is batched, else one by one)."""
+                 record: set[int] = frozenset(), bar: tqdm | None = None,
+                 end_at_success: bool = False) -> tuple[list[dict], dict[int, list]]:
+    """Roll the policy out from each seed (a batch of len(seeds) envs when the env is batched, else one by one);
+    with end_at_success an episode ends at its first success (a batch steps on until all have succeeded, the
+    steps after an episode's success counted for none of its results)."""
     check_action_size(env, policy.spec["action_dim"], str(obs.root))
     n_env = int(getattr(env.unwrapped, "num_envs", 1))
     horizon = obs.max_steps(env)
@@ -95,20 +101,26 @@ def run_episodes(policy: BCPolicy, obs: OnlineObservations, env, seeds: list[int
         for t in range(horizon):
             b = obs.batch(raw, env)
             for i, s in enumerate(batch_seeds):
-                if s in frames:
+                if s in frames and not (end_at_success and once[i]):
                     frames[s].append(_video_frame(b["frames"][i]))
             with torch.no_grad():
                 x = to_device(b, device)
                 action = obs.action(policy(x["images"], x["proprio"], x["goal"]))
             raw, reward, _, _, info = env.step(torch.from_numpy(action) if n_env > 1 else action[0])
+            running = ~once if end_at_success else np.ones(n_env, bool)  # episodes this step belongs to
             success = np.asarray(torch.as_tensor(info.get("success", False)).cpu()).reshape(-1).astype(bool)
             success = np.broadcast_to(success, (n_env,))
             first = np.where(success & ~once, t + 1, first)
             once |= success
-            ret += np.asarray(torch.as_tensor(reward).cpu(), np.float64).reshape(-1)
+            ret += np.where(running, np.asarray(torch.as_tensor(reward).cpu(), np.float64).reshape(-1), 0.0)
+            if end_at_success and once.all():
+                break
         for i, s in enumerate(batch_seeds):
-            results.append({"seed": int(s), "success_once": bool(once[i]), "success_at_end": bool(success[i]),
-                            "return": float(ret[i]), "first_success_step": int(first[i]), "steps": horizon})
+            ended = end_at_success and once[i]
+            results.append({"seed": int(s), "success_once": bool(once[i]),
+                            "success_at_end": None if end_at_success else bool(success[i]),
+                            "return": float(ret[i]), "first_success_step": int(first[i]),
+                            "steps": int(first[i]) if ended else horizon})
         videos.update(frames)
         if bar is not None:
             bar.update(len(batch_seeds))
@@ -127,8 +139,9 @@ def _init_worker(checkpoint: str, demos: str, depth: bool, max_steps: int) -> No
         _WORKER.update(policy=policy, obs=obs, env=obs.make_env(max_steps or None))
 
 
-def _worker_run(seeds: list[int], record: list[int]) -> tuple[list[dict], dict[int, list]]:
-    return run_episodes(_WORKER["policy"], _WORKER["obs"], _WORKER["env"], seeds, torch.device("cpu"), set(record))
+def _worker_run(seeds: list[int], record: list[int], end_at_success: bool) -> tuple[list[dict], dict[int, list]]:
+    return run_episodes(_WORKER["policy"], _WORKER["obs"], _WORKER["env"], seeds, torch.device("cpu"), set(record),
+                        end_at_success=end_at_success)
 
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike, opts: EvalOptions,
@@ -137,7 +150,13 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike,
     policy, cfg = load_policy(checkpoint, "cpu")
     depth = cfg["spec"]["in_channels"] == 4
     obs = OnlineObservations(demos, depth=depth)
-    seeds = obs.eval_seeds(opts.episodes, opts.eval_seed)
+    if opts.seeds == "train":
+        seeds = obs.split_seeds("train")[:opts.episodes]
+        if len(seeds) < opts.episodes:
+            raise DataError(f"{demos}: --seeds train: the train split has {len(seeds)} demos with a seed, "
+                            f"--episodes asks for {opts.episodes}")
+    else:
+        seeds = obs.eval_seeds(opts.episodes, opts.eval_seed)
     record = set(seeds[:opts.save_videos])
     t0 = time.perf_counter()
     bar = tqdm(total=len(seeds), unit="episode", desc=f"eval {obs.task}", disable=not progress, dynamic_ncols=True)
@@ -150,7 +169,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike,
         if dev.type == "cpu":
             torch.set_num_threads(1)  # as in the worker processes: the same floats, so the same episodes
         try:
-            episodes, videos = run_episodes(policy.to(dev), obs, env, seeds, dev, record, bar)
+            episodes, videos = run_episodes(policy.to(dev), obs, env, seeds, dev, record, bar, opts.end_at_success)
         finally:
             torch.set_num_threads(threads)
             env.close()
@@ -162,7 +181,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike,
         with worker_pool(opts.workers, initializer=_init_worker,
                          initargs=(str(checkpoint), str(demos), depth, opts.max_episode_steps),
                          preload=(SIMULATOR, __name__)) as pool:
-            futures = [pool.submit(_worker_run, c, [s for s in c if s in record]) for c in chunks if c]
+            futures = [pool.submit(_worker_run, c, [s for s in c if s in record], opts.end_at_success)
+                       for c in chunks if c]
             for f in futures:
                 eps, vids = f.result()
                 episodes += eps
@@ -181,11 +201,13 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike,
     return {
         "task": obs.task, "checkpoint": str(checkpoint), "epoch": cfg.get("epoch"),
         "success_rate": rate(PAPER_METRIC), "success_rate_metric": PAPER_METRIC,
-        "success_once": rate("success_once"), "success_at_end": rate("success_at_end"),
+        "success_once": rate("success_once"),
+        "success_at_end": None if opts.end_at_success else rate("success_at_end"),
+        "episode_end": "first success (success_once is all there is)" if opts.end_at_success else "horizon",
         "mean_return": rate("return"), "mean_first_success_step": float(np.mean(
             [e["first_success_step"] for e in episodes if e["first_success_step"] >= 0] or [-1])),
-        "episodes": len(episodes), "max_episode_steps": episodes[0]["steps"] if episodes else 0,
-        "seeds": seeds, "eval_seed": opts.eval_seed, "sim_backend": opts.sim_backend, "workers": opts.workers,
+        "episodes": len(episodes), "max_episode_steps": obs.horizon(opts.max_episode_steps or None),
+        "seeds": seeds, "seed_set": opts.seeds, "eval_seed": opts.eval_seed, "sim_backend": opts.sim_backend, "workers": opts.workers,
         "seeding": "per episode" if opts.sim_backend == "physx_cpu" else "per batch (ManiSkill GPU envs)",
         "seconds": seconds, "env_steps_per_s": sum(e["steps"] for e in episodes) / seconds,
         "per_episode": episodes, "videos": video_files,

@@ -38,6 +38,7 @@ from ..optim.schedules import cosine_lr
 from ..policy.policy import BCPolicy, build_policy
 from .config import RESUMABLE, BCConfig
 from .evaluate import evaluate_checkpoint
+from .features import cached_features, split_exists
 
 log = logging.getLogger(__name__)
 METRICS = ("epoch", "step", "train_loss", "val_loss", "lr", "samples_per_s", "success_rate", "success_at_end",
@@ -45,7 +46,10 @@ METRICS = ("epoch", "step", "train_loss", "val_loss", "lr", "samples_per_s", "su
 
 
 def bc_loss(policy: BCPolicy, batch: dict) -> torch.Tensor:
-    pred = policy(batch["images"], batch["proprio"], batch["goal"])
+    if "features" in batch:  # a frozen encoder's cached output
+        pred = policy.from_features(batch["features"], batch["proprio"], batch["goal"])
+    else:
+        pred = policy(batch["images"], batch["proprio"], batch["goal"])
     return F.mse_loss(pred.float(), batch["action"].float())
 
 
@@ -69,18 +73,29 @@ def train(cfg: BCConfig) -> dict:
     out, ckpts = Path(cfg.out), Path(cfg.out) / "checkpoints"
     torch.manual_seed(cfg.seed)
     depth = cfg.policy.rgbd
-    loader = bc_loader(cfg.demos, "train", batch_size=cfg.batch_size, seed=cfg.seed, num_workers=cfg.num_workers,
-                       depth=depth, pin_memory=device.type == "cuda")
+    train_args = dict(batch_size=cfg.batch_size, seed=cfg.seed, num_workers=cfg.num_workers, depth=depth,
+                      pin_memory=device.type == "cuda")
+    loader = bc_loader(cfg.demos, "train", shift=cfg.shift, **train_args)
+    spec = loader.transform.spec()
+    policy = build_policy(cfg.policy, spec).to(device)
+    if cfg.policy.frozen and cfg.shift and cfg.cache_features:
+        log.warning("a frozen encoder with --random-shift %d: its features differ at every step, so it runs at every "
+                    "step (no feature cache)", cfg.shift)
+    features = {}
+    if cfg.cached:  # computed once, or read from the cache; the stream then batches them in place of the images
+        image = loader.transform.image_identity()
+        features = {split: cached_features(cfg.demos, split, policy.encoder, image, depth, device,
+                                           cfg.feature_cache, cfg.progress) for split in ("train", "val")
+                    if split_exists(cfg.demos, split)}
+        loader = bc_loader(cfg.demos, "train", features=features["train"], **train_args)
     val = None  # no val split (tiny datasets): the val loss is left empty
     try:
         n_val = bc_loader(cfg.demos, "val", batch_size=1, depth=depth, normalize=False).samples_per_epoch
         # whole batches only (as every loader batches): a split smaller than the batch is one batch
         val = bc_loader(cfg.demos, "val", batch_size=min(cfg.batch_size, n_val), seed=cfg.seed, num_workers=0,
-                        depth=depth, shuffle=False)
+                        depth=depth, shuffle=False, features=features.get("val"))
     except ValueError as e:
         log.warning("no val loss: %s", e)
-    spec = loader.transform.spec()
-    policy = build_policy(cfg.policy, spec).to(device)
     optimizer = torch.optim.AdamW(policy.param_groups(cfg.lr, cfg.weight_decay))
     config = {**cfg.to_json(), "spec": spec}
     total = cfg.epochs * len(loader)

@@ -11,8 +11,9 @@ class PolicyConfig:
     """The visual encoder, how proprioception enters, and the head's sizes."""
 
     encoder: str = "scratch"
-    """scratch, a weights file (our encoder.safetensors, or a torchvision resnet18 state dict), a pretraining
-    checkpoint folder, or a pretraining run folder (its checkpoints/last)."""
+    """scratch (random initialisation, trained with the policy), a weights file (our encoder.safetensors, or a
+    torchvision resnet18 state dict), a pretraining checkpoint folder, or a pretraining run folder (its
+    checkpoints/last); random: a random initialisation that may be frozen (a random-feature probe, on purpose)."""
     encoder_mode: Literal["finetune", "frozen"] = "finetune"
     """finetune: trained with the policy (at lr x --encoder-lr-mult); frozen: fixed weights, BN in eval mode."""
     encoder_lr_mult: float = 1.0
@@ -41,6 +42,12 @@ class PolicyConfig:
             raise ValueError(f"--encoder-lr-mult must be >= 0, got {self.encoder_lr_mult}")
         if not self.head_hidden or min(self.head_hidden) < 1:
             raise ValueError(f"--head-hidden must be positive widths, got {self.head_hidden}")
+
+    @property
+    def frozen(self) -> bool:
+        """The encoder's weights stay as loaded (a finetuned encoder at lr x 0 counts: its BN statistics would
+        drift otherwise)."""
+        return self.encoder_mode == "frozen" or self.encoder_lr_mult == 0
 
     def to_json(self) -> dict:
         d = asdict(self)

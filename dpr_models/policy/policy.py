@@ -53,8 +53,7 @@ class BCPolicy(nn.Module):
             extra = sum(self.groups.values())
         self.head_in = c + extra + spec["goal_dim"]
         self.head = mlp([self.head_in, *cfg.head_hidden, spec["action_dim"]])
-        # a finetuned encoder at lr x 0 would not learn but its BN statistics would drift: it is frozen
-        self.frozen = cfg.encoder_mode == "frozen" or cfg.encoder_lr_mult == 0
+        self.frozen = cfg.frozen
         if self.frozen:
             self.encoder.requires_grad_(False)
 
@@ -67,7 +66,11 @@ class BCPolicy(nn.Module):
     def forward(self, images: torch.Tensor, proprio: dict[str, torch.Tensor], goal: torch.Tensor,
                 return_attention: bool = False):
         """-> actions (B, a) (normalised as the loader's targets); with return_attention, also (B, m, n) or None."""
-        z = self.encoder(images)
+        return self.from_features(self.encoder(images), proprio, goal, return_attention)
+
+    def from_features(self, z: torch.Tensor, proprio: dict[str, torch.Tensor], goal: torch.Tensor,
+                      return_attention: bool = False):
+        """The policy after its encoder: z (B, 512, h, w) the encoder's map (a frozen encoder's, cached)."""
         tokens = z.flatten(2).transpose(1, 2)  # (B, m, 512)
         parts = [tokens.mean(1)]
         weights = None
@@ -95,5 +98,9 @@ class BCPolicy(nn.Module):
 
 def build_policy(cfg: PolicyConfig, spec: dict) -> BCPolicy:
     """A policy with the encoder named by cfg.encoder (weights read from local files only)."""
-    weights = None if cfg.encoder == "scratch" else resolve_encoder_weights(cfg.encoder)
+    if cfg.encoder == "scratch" and cfg.frozen:
+        raise ValueError("--encoder scratch with a frozen encoder (--encoder-mode frozen or --encoder-lr-mult 0) "
+                         "would train the head on the features of random weights: name pretrained weights with "
+                         "--encoder, or pass --encoder random to probe random features on purpose")
+    weights = None if cfg.encoder in ("scratch", "random") else resolve_encoder_weights(cfg.encoder)
     return BCPolicy(cfg, spec, resnet18_encoder(spec["in_channels"], weights))

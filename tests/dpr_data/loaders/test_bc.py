@@ -68,3 +68,46 @@ def test_a_damaged_demos_shard_is_skipped_and_counted_alike_for_any_worker_count
         L = bc_loader(out, batch_size=8, shuffle=False, num_workers=workers)
         n = sum(len(b["action"]) for b in L)
         assert n == len(L) * 8 and L.errors == bad, workers
+
+
+@pytest.fixture(scope="module")
+def rgbd_dir(tmp_path_factory):
+    """ManiSkill 2's PickCube-v0 file converted with its depth."""
+    from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
+
+    if not MS2.exists():
+        pytest.skip(f"fixture missing: {MS2}")
+    out = tmp_path_factory.mktemp("rgbd")
+    convert_demos(ConvertDemosConfig(file=MS2, out=out, depth=True, progress=False))
+    return out / "PickCube-v0"
+
+
+def test_random_shift_moves_each_view_alone_and_its_depth_with_it(rgbd_dir):
+    from dpr_data.loaders.bc import random_shift
+
+    task_dir = rgbd_dir
+
+    view = np.arange(6 * 5 * 3, dtype=np.uint8).reshape(6, 5, 3)
+    np.testing.assert_array_equal(random_shift(view, 2, 2, 2), view)  # the middle offset: no shift
+    moved = random_shift(view, 2, 0, 4)  # 2 px down, 2 px left: the top rows repeat the edge
+    np.testing.assert_array_equal(moved[2:, :3], view[:4, 2:])
+    np.testing.assert_array_equal(moved[0], moved[2])
+    plain = bc_loader(task_dir, "train", batch_size=8, shuffle=False, depth=True)
+    a, b = (next(iter(bc_loader(task_dir, "train", batch_size=8, shuffle=False, depth=True, shift=4, seed=s)))
+            for s in (0, 0))
+    ref = next(iter(plain))
+    torch.testing.assert_close(a["images"], b["images"])  # the shift is drawn from the loader's seed
+    assert a["key"] == ref["key"] and not torch.equal(a["images"], ref["images"])
+    for k in ("action", "goal"):
+        torch.testing.assert_close(a[k], ref[k])  # only pixels move
+    # each view (base over hand, RGB and depth) was cropped from its own padded copy of the unshifted one
+    h = ref["images"].shape[2] // 2
+    for i in range(8):
+        for top in (0, h):
+            got, src = a["images"][i, :, top:top + h].numpy(), ref["images"][i, :, top:top + h].numpy()
+            padded = np.pad(src, ((0, 0), (4, 4), (4, 4)), mode="edge")
+            hits = [(dy, dx) for dy in range(9) for dx in range(9)
+                    if np.array_equal(padded[:, dy:dy + h, dx:dx + src.shape[2]], got)]
+            assert hits, (i, top)  # RGB and depth found at one offset together
+    with pytest.raises(ValueError, match="shift"):
+        bc_loader(task_dir, "train", batch_size=8, shift=-1)

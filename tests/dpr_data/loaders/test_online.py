@@ -77,3 +77,34 @@ def test_not_demos_is_one_clear_error(tmp_path, sample_source):
     build_scannet(BuildScanNetConfig(source=sample_source, out=tmp_path / "s", progress=False))
     with pytest.raises(DprDataError, match="not ManiSkill demos"):
         OnlineObservations(tmp_path / "s")
+
+
+def test_the_evaluators_first_observation_from_a_demo_seed_is_that_demos_first_sample(pickcube):
+    """Our own recording (two cameras, the wrist camera robot): a reset from each demo's seed gives its first
+    recorded sample through the loader's transform: both views in the recorded order and pixel for pixel (the shards
+    hold PNG, lossless), proprioception and goal exact."""
+    import pyarrow.parquet as pq
+
+    from dpr_data.loaders import bc_loader
+
+    demos, manifest = pickcube
+    obs = OnlineObservations(demos)
+    assert obs.transform.cameras == list(manifest.model_extra["cameras"]) == ["base_camera", "hand_camera"]
+    loader = bc_loader(demos, "train", batch_size=1, shuffle=False)
+    firsts = {b["key"][0].split("/")[0]: b for b in loader if b["key"][0].endswith("/0000")}
+    rows = {f"{r['trajectory']:06d}": r for r in pq.read_table(demos / "index.parquet").to_pylist()}
+    assert firsts and set(firsts) <= set(rows)
+    env = obs.make_env()
+    try:
+        for traj, recorded in firsts.items():
+            raw, _ = env.reset(seed=rows[traj]["seed"], options={"reconfigure": True})
+            live = obs.batch(raw, env)
+            sample = first_step(demos, int(traj))
+            for cam, view in zip(obs.transform.cameras, live["frames"][0]):  # the camera order of the shards
+                np.testing.assert_array_equal(view, decode_member("png", sample[f"{cam}.png"]), err_msg=f"{traj} {cam}")
+            np.testing.assert_array_equal(live["images"].numpy(), recorded["images"].numpy())
+            for k in recorded["proprio"]:
+                np.testing.assert_array_equal(live["proprio"][k].numpy(), recorded["proprio"][k].numpy(), err_msg=k)
+            np.testing.assert_array_equal(live["goal"].numpy(), recorded["goal"].numpy())
+    finally:
+        env.close()

@@ -130,3 +130,29 @@ def test_an_env_that_cannot_start_is_one_line_in_the_main_process_or_the_workers
         evaluate_checkpoint(run / "checkpoints" / "last", bad, EvalOptions(episodes=2, max_episode_steps=2,
                                                                            workers=workers), "cpu", None, False)
     assert "\n" not in str(e.value)
+
+
+def test_ending_episodes_at_their_first_success_keeps_success_once_per_seed(run, demos):
+    """The paper's protocol: an episode that never succeeds runs the horizon either way; success_once is the same
+    per seed, success_at_end is not measured (a succeeding policy's shorter episodes: tests/pipelines/test_shipped)."""
+    opts = dict(episodes=2, max_episode_steps=5)
+    full = evaluate_checkpoint(run / "checkpoints" / "last", demos, EvalOptions(**opts), "cpu", None, False)
+    ended = evaluate_checkpoint(run / "checkpoints" / "last", demos, EvalOptions(end_at_success=True, **opts), "cpu",
+                                None, False)
+    assert [e["success_once"] for e in full["per_episode"]] == [e["success_once"] for e in ended["per_episode"]]
+    assert ended["success_at_end"] is None and "first success" in ended["episode_end"]
+    assert full["episode_end"] == "horizon" and ended["max_episode_steps"] == full["max_episode_steps"] == 5
+    for a, b in zip(full["per_episode"], ended["per_episode"]):
+        assert b["success_at_end"] is None
+        assert b["steps"] == (b["first_success_step"] if b["success_once"] else 5)
+        if not a["success_once"]:
+            assert a["return"] == b["return"]  # the same steps, so the same rewards
+
+
+def test_train_seeds_are_the_train_demos_own_starts(run, demos):
+    res = evaluate_checkpoint(run / "checkpoints" / "last", demos, EvalOptions(episodes=2, max_episode_steps=2,
+                                                                              seeds="train"), "cpu", None, False)
+    assert res["seed_set"] == "train" and res["seeds"] == OnlineObservations(demos).split_seeds("train")[:2]
+    with pytest.raises(DprDataError, match="the train split has"):
+        evaluate_checkpoint(run / "checkpoints" / "last", demos, EvalOptions(episodes=500, seeds="train"), "cpu",
+                            None, False)
