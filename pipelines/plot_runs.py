@@ -1,9 +1,10 @@
-"""Learning curves of `dpr-train dapg` runs: success rate on held-out seeds against env steps and wall time,
-one line per run, and a summary table (best, where it was reached, the first evaluation at the target).
+"""Learning curves of training runs: success rate on held-out seeds against training progress and wall time, one
+line per run, and a summary table (best, where it was reached, the first evaluation at the target).
 
     python pipelines/plot_runs.py RUN [RUN ...] [--label NAME ...] [--out curves.png] [--target 0.6] [--title T]
 
-Any run folders (a shipped expert's too: experts/PickCube-v1); bench_dapg.py draws its runs with the same code.
+`dpr-train dapg` runs (progress in env steps; a shipped expert's too: experts/PickCube-v1) or `dpr-train bc` runs
+(progress in epochs), one kind per plot; bench_dapg.py draws its runs with the same code.
 """
 
 from __future__ import annotations
@@ -17,37 +18,52 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tables import print_table  # noqa: E402
 
-COLUMNS = ("env_steps", "seconds", "success_rate")
+COLUMNS = ("env_steps", "seconds", "success_rate")  # a dapg run's metrics.csv
+BC_COLUMNS = ("epoch", "seconds", "success_rate")  # a bc run's
+PROGRESS = {"env_steps": ("env steps", 1e6, "env steps (millions)"), "epochs": ("epochs", 1, "epochs")}
 
 
 def curve(run: Path) -> list[dict]:
-    """The run's evaluated iterations (metrics.csv rows with a success rate); [] before its first. A running run's
-    half-written last row is left out."""
+    """The run's evaluated rows (metrics.csv rows with a success rate), each with its progress (`env_steps`, or
+    `epochs` done for a bc run); [] before its first. A running run's half-written last row is left out."""
     if not (run / "metrics.csv").exists():
         return []
     with open(run / "metrics.csv", newline="") as f:
         reader = csv.DictReader(f)
-        missing = [k for k in COLUMNS if k not in (reader.fieldnames or [])]
+        names = reader.fieldnames or []
+        bc = "env_steps" not in names and "epoch" in names
+        missing = [k for k in (BC_COLUMNS if bc else COLUMNS) if k not in names]
         if missing:
             raise ValueError(f"no {', '.join(missing)} column")
-        return [r for r in reader if r["success_rate"] not in ("", None)]  # None: a row being written, skipped
+        rows = [r for r in reader if r["success_rate"] not in ("", None)]  # None: a row being written, skipped
+    for r in rows:
+        if bc and r.get("epoch") is not None:
+            r["epochs"] = str(int(r["epoch"]) + 1)
+    return rows
+
+
+def progress_key(rows: list[dict]) -> str:
+    return "epochs" if rows and "epochs" in rows[0] else "env_steps"
 
 
 def summary(name: str, rows: list[dict], target: float) -> dict:
     if not rows:
         return {"approach": name, "evals": 0}
-    best = max(rows, key=lambda r: (float(r["success_rate"]), -int(r["env_steps"])))
+    key = progress_key(rows)
+    best = max(rows, key=lambda r: (float(r["success_rate"]), -int(r[key])))
     hit = next((r for r in rows if float(r["success_rate"]) >= target), None)
+    hours = lambda r: float(r["seconds"]) / 3600 if r.get("seconds") not in ("", None) else None  # noqa: E731
     return {"approach": name, "evals": len(rows), "best": float(best["success_rate"]),
-            "best_steps": int(best["env_steps"]), "best_hours": float(best["seconds"]) / 3600,
-            "target_steps": int(hit["env_steps"]) if hit else None,
-            "last_steps": int(rows[-1]["env_steps"]), "last_hours": float(rows[-1]["seconds"]) / 3600}
+            "best_steps": int(best[key]), "best_hours": hours(best),
+            "target_steps": int(hit[key]) if hit else None,
+            "last_steps": int(rows[-1][key]), "last_hours": hours(rows[-1])}
 
 
-def print_summary(rows: list[dict], target: float) -> None:
+def print_summary(rows: list[dict], target: float, key: str = "env_steps") -> None:
     fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
-    print_table(["approach", "evals", "best", "env steps at best", "hours at best", f"env steps to {target:.0%}",
-                 "env steps run", "hours run"],
+    unit = PROGRESS[key][0]
+    print_table(["approach", "evals", "best", f"{unit} at best", "hours at best", f"{unit} to {target:.0%}",
+                 f"{unit} run", "hours run"],
                 [[r["approach"], str(r["evals"]), fmt(r.get("best"), ".0%"), fmt(r.get("best_steps"), ","),
                   fmt(r.get("best_hours"), ".2f"), fmt(r.get("target_steps"), ",") if r.get("evals") else "-",
                   fmt(r.get("last_steps"), ","), fmt(r.get("last_hours"), ".2f")] for r in rows], markdown=True)
@@ -61,12 +77,15 @@ def plot_curves(curves: dict[str, list[dict]], out: Path, title: str, target: fl
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    progress = progress_key(next((c for c in curves.values() if c), []))
+    _, scale0, xlabel = PROGRESS[progress]
     for name, c in curves.items():
         if not c:
             continue
-        for ax, key, scale in ((axes[0], "env_steps", 1e6), (axes[1], "seconds", 3600)):
-            ax.plot([float(r[key]) / scale for r in c], [float(r["success_rate"]) for r in c], marker=".", label=name)
-    for ax, label in zip(axes, ("env steps (millions)", "wall time (hours, this machine)")):
+        for ax, key, scale in ((axes[0], progress, scale0), (axes[1], "seconds", 3600)):
+            pts = [(float(r[key]) / scale, float(r["success_rate"])) for r in c if r.get(key) not in ("", None)]
+            ax.plot([x for x, _ in pts], [y for _, y in pts], marker=".", label=name)
+    for ax, label in zip(axes, (xlabel, "wall time (hours, this machine)")):
         ax.axhline(target, color="grey", ls="--", lw=0.8)
         ax.set(xlabel=label, ylabel="success rate (held-out seeds)", ylim=(-0.02, 1.02), title=title)
         ax.grid(alpha=0.3)
@@ -80,7 +99,7 @@ def plot_curves(curves: dict[str, list[dict]], out: Path, title: str, target: fl
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("runs", nargs="+", type=Path, help="dpr-train dapg run folders")
+    ap.add_argument("runs", nargs="+", type=Path, help="dpr-train dapg or dpr-train bc run folders")
     ap.add_argument("--label", nargs="+", help="a name per run (default: the folder's name)")
     ap.add_argument("--out", type=Path, default=Path("curves.png"))
     ap.add_argument("--target", type=float, default=0.9, help="the dashed line, and the table's 'env steps to' column")
@@ -94,20 +113,25 @@ def main(argv: list[str] | None = None) -> int:
     curves, tasks = {}, set()
     for run, name in zip(a.runs, labels):
         if not (run / "metrics.csv").is_file():
-            print(f"plot_runs: error: {run}: no metrics.csv (not a dpr-train dapg run folder)", file=sys.stderr)
+            print(f"plot_runs: error: {run}: no metrics.csv (not a dpr-train dapg or bc run folder)", file=sys.stderr)
             return 1
         try:
             curves[name] = curve(run)
-            [(int(r["env_steps"]), float(r["seconds"]), float(r["success_rate"])) for r in curves[name]]
+            key = progress_key(curves[name])
+            [(int(r[key]), float(r["success_rate"])) for r in curves[name]]
         except (KeyError, TypeError, ValueError, csv.Error) as e:  # TypeError: a short (half-written) row
-            print(f"plot_runs: error: {run / 'metrics.csv'}: not a dapg metrics file ({type(e).__name__}: {e})",
+            print(f"plot_runs: error: {run / 'metrics.csv'}: not a dapg or bc metrics file ({type(e).__name__}: {e})",
                   file=sys.stderr)
             return 1
         try:
             tasks.add(json.loads((run / "config.json").read_text()).get("task"))
         except (OSError, ValueError, AttributeError):  # the title is then the runs' names
             pass
-    print_summary([summary(n, c, a.target) for n, c in curves.items()], a.target)
+    kinds = {progress_key(c) for c in curves.values() if c}
+    if len(kinds) > 1:
+        print("plot_runs: error: dapg runs (env steps) and bc runs (epochs) cannot share a plot", file=sys.stderr)
+        return 1
+    print_summary([summary(n, c, a.target) for n, c in curves.items()], a.target, kinds.pop() if kinds else "env_steps")
     title = a.title or ", ".join(sorted(t for t in tasks if isinstance(t, str))) or ", ".join(labels)
     print(f"\ncurves: {plot_curves(curves, a.out, title, a.target)}")
     return 0

@@ -2,7 +2,8 @@
 `eval_every` epochs, the best checkpoint by success rate kept.
 
     RUN/config.json         the resolved config, plus the policy's spec (group sizes, goal, action, channels)
-    RUN/metrics.csv, tb/    per epoch: train_loss, val_loss, lr, samples_per_s, success_rate (when evaluated)
+    RUN/metrics.csv, tb/    per epoch: train_loss, val_loss, lr, samples_per_s, success_rate (when evaluated),
+                            seconds (the run's wall time so far, over its resumes)
     RUN/evals/epoch-NNNN.json  each online evaluation (see evaluate.py)
     RUN/eval.json           the best evaluation so far (success_rate, episodes, seeds, per-episode results)
     RUN/checkpoints/<epoch>/  config.json + model/encoder/optimizer/rng safetensors + state.json;
@@ -42,7 +43,7 @@ from .features import cached_features, split_exists
 
 log = logging.getLogger(__name__)
 METRICS = ("epoch", "step", "train_loss", "val_loss", "lr", "samples_per_s", "success_rate", "success_at_end",
-           "mean_return")
+           "mean_return", "seconds")
 
 
 def bc_loss(policy: BCPolicy, batch: dict) -> torch.Tensor:
@@ -124,6 +125,8 @@ def train(cfg: BCConfig) -> dict:
     writer = csv.DictWriter(metrics_file, METRICS)
     writer.writeheader()
     writer.writerows(kept)
+    # wall time of the run so far (training and evaluation), summed over its resumes
+    clock = time.perf_counter() - (float(kept[-1]["seconds"]) if kept and kept[-1].get("seconds") else 0.0)
     autocast = bf16_autocast(device, cfg.bf16)
     row: dict = {}
     bar = tqdm(total=total, initial=step, unit="step", desc="bc", disable=not cfg.progress, dynamic_ncols=True)
@@ -169,6 +172,7 @@ def train(cfg: BCConfig) -> dict:
                 write_json_atomic(out / "eval.json", res)
             # the state saved with this epoch must know the best (a resume continues from it)
             write_json_atomic(ckpts / name / "state.json", {"epoch": epoch, "step": step, "best": best})
+        row["seconds"] = time.perf_counter() - clock
         writer.writerow({k: row.get(k, "") if row.get(k) is not None else "" for k in METRICS})
         metrics_file.flush()
         link(ckpts, "last", name)
