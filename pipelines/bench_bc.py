@@ -1,6 +1,7 @@
 """Benchmark of BC training: finetuned against frozen, and frozen with its features cached, in one run.
 
-    python pipelines/bench_bc.py --demos OUT/PickCube-v1 [--steps 20] [--batch-size 64] [--threads 2]
+    python pipelines/bench_bc.py --demos OUT/PickCube-v1 [--steps 20] [--batch-size 64] [--threads 2] [--bf16]
+                                 [--device cuda]
 
 Each mode trains the paper's policy on the same train split with the trainer's own loader and loss
 (`dpr_models.bc.train.bc_loss`), for --steps optimizer steps after 2 warm-up steps (20x as many cached), in this
@@ -26,8 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tables import print_table  # noqa: E402
 
 
-def steps_per_s(loader, policy, steps: int) -> float:
+def steps_per_s(loader, policy, steps: int, device: torch.device, bf16: bool) -> float:
     from dpr_models.bc.train import bc_loss
+    from dpr_models.devices import bf16_autocast, to_device
 
     opt = torch.optim.AdamW(policy.param_groups(3e-4, 1e-6))
     policy.train()
@@ -35,14 +37,19 @@ def steps_per_s(loader, policy, steps: int) -> float:
     while done < steps + 2:
         for batch in loader:
             if done == 2:
+                if device.type == "cuda":
+                    torch.cuda.synchronize()
                 t = time.perf_counter()
-            loss = bc_loss(policy, batch)
+            with bf16_autocast(device, bf16):
+                loss = bc_loss(policy, to_device(batch, device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             done += 1
             if done == steps + 2:
                 break
+    if device.type == "cuda":
+        torch.cuda.synchronize()
     return steps * loader.batch_size / (time.perf_counter() - t)
 
 
@@ -53,8 +60,11 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--workers", type=int, default=1, help="DataLoader workers")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--bf16", action="store_true", help="bf16 autocast (as dpr-train bc --bf16)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
     from dpr_data.loaders import bc_loader
     from dpr_models.bc.features import cached_features
     from dpr_models.encoders import ResNet18Encoder
@@ -75,15 +85,16 @@ def main() -> None:
             cfg = PolicyConfig(encoder="scratch" if mode == "finetune" else str(weights),
                                encoder_mode="finetune" if mode == "finetune" else "frozen")
             torch.manual_seed(0)
-            policy = build_policy(cfg, loader.transform.spec())
+            policy = build_policy(cfg, loader.transform.spec()).to(device)
             note = ""
             if mode == "frozen-cached":
                 t = time.perf_counter()
                 table = cached_features(args.demos, "train", policy.encoder, loader.transform.image_identity(),
-                                        False, torch.device("cpu"), Path(tmp) / "cache", progress=False)
+                                        False, device, Path(tmp) / "cache", progress=False)
                 note = f"cache built once: {len(table)} samples in {time.perf_counter() - t:.0f} s"
                 loader = bc_loader(args.demos, "train", features=table, **common)
-            rate = steps_per_s(loader, policy, args.steps * (20 if mode == "frozen-cached" else 1))  # a like time
+            rate = steps_per_s(loader, policy, args.steps * (20 if mode == "frozen-cached" else 1), device,  # a like time
+                               args.bf16)
             base = base or rate
             rows.append([mode, f"{rate:.0f}", f"{rate / base:.1f}x", note])
     print_table(["mode", "samples/s", "vs finetune", "note"], rows)

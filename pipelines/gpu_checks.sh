@@ -8,7 +8,12 @@
 # 3. a short dpr pretraining run on cuda through dpr-train's code path, resumed once (bf16, checkpoints);
 # 4. issue 11: 100 motion-planned PickCube-v1 demos, then `dpr-train dapg` on physx_cuda with 1024 GPU envs
 #    (target: >= 90% success on held-out seeds within 10 minutes), then its eval on GPU envs.
-# CHECKS="loaders pretrain train dapg" picks sections (default: all; the dapg section alone is about 12 minutes).
+# 5. issue 27: the visual BC recipe at the paper's 128x128 on CUDA: 300 PickCube-v1 demos from the shipped DAPG
+#    expert (two cameras), `dpr-train bc` (scratch ResNet18, proprio injection, random shift, bf16) for up to
+#    8 minutes with evaluations ended at first success, then its best checkpoint on 100 held-out seeds, and the
+#    frozen-feature cache's samples/s against finetuning (pipelines/bench_bc.py).
+# CHECKS="loaders pretrain train dapg bc" picks sections (default: all; the dapg section alone is about 12 minutes,
+# the bc section about 12).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-gpu_out}
@@ -22,7 +27,7 @@ if [ -d .whl ]; then
 fi
 { nvidia-smi -L; $PY -c "import torch, torchvision, numpy, cv2; print(torch.__version__, torchvision.__version__, numpy.__version__, cv2.__version__, torch.cuda.get_device_name())"; nproc; } 2>&1 | tee "$OUT/machine.txt"
 W=$(( $(nproc) > 8 ? 8 : $(nproc) ))
-CHECKS=${CHECKS:-loaders pretrain train dapg}
+CHECKS=${CHECKS:-loaders pretrain train dapg bc}
 want() { case " $CHECKS " in *" $1 "*) return 0;; esac; return 1; }
 run() { local name=$1; shift; echo "== $name: $*"; timeout "${LIMIT:-150}" "$@" 2>&1 | grep -v '%|' | tee "$OUT/$name.txt"; }
 if want loaders; then
@@ -56,5 +61,18 @@ if want dapg; then
   cp bench_out/gpu_dapg/metrics.csv "$OUT/gpu_dapg_metrics.csv" 2>/dev/null
   LIMIT=120 run dapg_eval $PY -m dpr_models.cli eval --policy bench_out/gpu_dapg --episodes 100 \
     --sim-backend physx_cuda --no-progress
+fi
+if want bc; then
+  LIMIT=240 run bc_demos $PY -m dpr_data.cli collect-demos --task PickCube-v1 --expert dapg:experts/PickCube-v1 \
+    --num-trajectories 300 --image-size 128 --max-episode-steps 50 --out bench_out/gpu_bc_demos --workers "$W" \
+    --no-progress
+  rm -rf bench_out/gpu_bc
+  LIMIT=${BC_LIMIT:-480} run bc_cuda $PY -m dpr_models.cli bc --demos bench_out/gpu_bc_demos/PickCube-v1 \
+    --out bench_out/gpu_bc --epochs 30 --eval-every 10 --episodes 50 --workers "$W" --end-at-success --bf16 \
+    --num-workers 4 --device "$DEVICE" --no-progress
+  cp bench_out/gpu_bc/metrics.csv "$OUT/gpu_bc_metrics.csv" 2>/dev/null
+  LIMIT=180 run bc_eval $PY -m dpr_models.cli eval --policy bench_out/gpu_bc --episodes 100 --eval-seed 1 \
+    --workers "$W" --end-at-success --no-progress
+  LIMIT=180 run bc_bench $PY pipelines/bench_bc.py --demos bench_out/gpu_bc_demos/PickCube-v1 --device "$DEVICE"
 fi
 echo "gpu_checks: done; results in $OUT"

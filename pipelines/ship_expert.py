@@ -1,11 +1,16 @@
-"""Copy the small part of a `dpr-train dapg` run that an expert needs into experts/<task>/ (committed with the repo).
+"""Copy the small part of a training run that acting needs into experts/ (committed with the repo).
 
     python pipelines/ship_expert.py RUN [--dest experts]
 
-Kept: config.json, metrics.csv, eval.json (the best held-out evaluation), dataset/ (the demos' manifest, stats and
-index: held-out seeds), checkpoints/best/{policy.safetensors, config.json, state.json} as a plain folder. Left
-out: the value/critic weights, optimizer and RNG states, replay chunks, TensorBoard events and the other
-checkpoints (a shipped expert acts; it is not resumed).
+A `dpr-train dapg` run -> experts/<task>/: config.json, metrics.csv, eval.json (the best held-out evaluation),
+dataset/ (the demos' manifest, stats and index: held-out seeds), checkpoints/best/{policy.safetensors, config.json,
+state.json} as a plain folder. Left out: the value/critic weights, optimizer and RNG states, replay chunks,
+TensorBoard events and the other checkpoints (a shipped expert acts; it is not resumed).
+
+A `dpr-train bc` run -> experts/<task>-bc/: the same files, evals/ (every online evaluation), and
+checkpoints/best/model.safetensors in half precision (float16: half the bytes; `dpr-train eval` and
+`collect-demos --expert policy:` load it into the float32 policy). The configs name the demos as `dataset` (the copy
+beside them) and keep no run-time flags (out, progress, resume, device, the feature cache's folder).
 """
 
 from __future__ import annotations
@@ -15,24 +20,49 @@ import json
 import shutil
 from pathlib import Path
 
+RUNTIME = ("out", "progress", "resume", "device", "feature_cache")  # how a bc run ran, not what it is
+
+
+def _bc_config(cfg: dict) -> dict:
+    return {**{k: v for k, v in cfg.items() if k not in RUNTIME}, "demos": "dataset"}
+
+
+def _half(src: Path, dst: Path) -> None:
+    """The floating-point tensors of a safetensors file in float16 (integer buffers as they are)."""
+    from safetensors.torch import load_file, save_file
+
+    state = load_file(str(src))
+    save_file({k: v.half() if v.is_floating_point() else v for k, v in state.items()}, str(dst))
+
 
 def ship(run: Path, dest: Path) -> Path:
     cfg = json.loads((run / "config.json").read_text())
     best = (run / "checkpoints" / "best").resolve()
-    if cfg.get("kind") != "dpr-rl-expert" or not (best / "policy.safetensors").is_file():
-        raise SystemExit(f"{run}: not a dpr-train dapg run with a best checkpoint")
-    out = dest / cfg["task"]
-    tmp = dest / f".{cfg['task']}.tmp"
+    bc = "spec" in cfg and "policy" in cfg
+    if bc:
+        task = json.loads((run / "dataset" / "manifest.json").read_text())["task"]
+        name, weights = f"{task}-bc", "model.safetensors"
+    else:
+        name, weights = cfg.get("task"), "policy.safetensors"
+    if not (bc or cfg.get("kind") == "dpr-rl-expert") or not (best / weights).is_file():
+        raise SystemExit(f"{run}: not a dpr-train dapg or bc run with a best checkpoint")
+    out = dest / name
+    tmp = dest / f".{name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "checkpoints" / "best").mkdir(parents=True)
     (tmp / "dataset").mkdir()
-    for name in ("config.json", "metrics.csv", "eval.json"):
-        shutil.copyfile(run / name, tmp / name)
-    for name in ("manifest.json", "stats.json", "index.parquet"):
-        if (run / "dataset" / name).exists():
-            shutil.copyfile(run / "dataset" / name, tmp / "dataset" / name)
-    for name in ("policy.safetensors", "config.json", "state.json"):
-        shutil.copyfile(best / name, tmp / "checkpoints" / "best" / name)
+    for f in ("config.json", "metrics.csv", "eval.json"):
+        shutil.copyfile(run / f, tmp / f)
+    for f in ("manifest.json", "stats.json", "index.parquet"):
+        if (run / "dataset" / f).exists():
+            shutil.copyfile(run / "dataset" / f, tmp / "dataset" / f)
+    for f in ("config.json", "state.json") + (() if bc else (weights,)):
+        shutil.copyfile(best / f, tmp / "checkpoints" / "best" / f)
+    if bc:
+        _half(best / weights, tmp / "checkpoints" / "best" / weights)
+        shutil.copytree(run / "evals", tmp / "evals")
+        for f in (tmp / "config.json", tmp / "checkpoints" / "best" / "config.json"):
+            f.write_text(json.dumps(_bc_config(json.loads(f.read_text())), indent=1, sort_keys=True))
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)
     return out

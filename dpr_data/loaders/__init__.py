@@ -13,6 +13,8 @@ Both return a ShardLoader: DDP-aware (equal batches on every rank), epoch-aware,
     ray_dataset(path, split)   a split as a Ray Data dataset, rows decoded by our decoders (the `.[ray]` extra)
     location(path_or_url)   one canonical spelling of a folder or URL (what --resume compares)
     ShardRoot(path_or_url)   a build's folder or URL: its manifest(), its files read by relative path
+    FeatureTable(keys, features, proprio, goal, action, shards)   a split's per-sample arrays in memory, which
+        bc_loader(features=...) reads in place of the shards (a frozen encoder's cached output)
     worker_pool(n, initializer, initargs, preload=())   worker processes forked by a forkserver that imported
         `preload` once (SIMULATOR: ManiSkill); Ctrl-C ends them quietly. process_context(modules), adopt_environment(env):
         the same for other process starters (RL env processes); startup_errors(what, error): an initializer's
@@ -26,7 +28,7 @@ from ..errors import DprDataError as DataError  # what a bad path or manifest ra
 _WHERE = {
     "bc_loader": ".bc", "check_has_images": ".bc", "DecodeError": "..shards.decode", "decode_member": "..shards.decode", "FinishViews": ".device",
     "OnlineObservations": ".online", "check_action_size": ".online", "check_task": ".online",
-    "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardRoot": ".root", "ShardLoader": ".stream",
+    "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardRoot": ".root", "FeatureTable": ".features", "ShardLoader": ".stream",
     "ray_dataset": ".ray_data", "decode_sample": ".ray_data",
     "worker_pool": "..engines.local", "process_context": "..engines.local", "adopt_environment": "..engines.local",
     "startup_errors": "..engines.local", "SIMULATOR": "..engines.local",

@@ -13,9 +13,9 @@ inverts it for the policy's outputs. With depth=True (demos recorded with --dept
 channel: each view's depth in metres over DEPTH_RANGE_M, clipped to [0, 1], then (x - 0.5) / 0.25, stacked
 like the RGB (the RGBD-fusion baseline's input). With shift=P (the train split's augmentation) each view is
 padded by P pixels (its border repeated) and cropped back at a random offset, independently per view and per
-sample, its depth with it: DrQ's random shift (4 px at 84 px there). With features=F (a mapping from sample key
-to an array: a frozen encoder's cached output) a batch carries `features` (B, ...) float32 from F in place of
-`images`, which are not decoded. `loader.transform.spec()` gives the shapes a
+sample, its depth with it: DrQ's random shift (4 px at 84 px there). With features=T (a FeatureTable: a frozen
+encoder's cached output and each step's state, see features.py) a batch carries `features` (B, ...) float32 in
+place of `images`, and the stream reads T instead of the shards (the same samples in the same order). `loader.transform.spec()` gives the shapes a
 policy needs. The same transform, without the shift, turns live simulator observations into the same tensors
 (see online.py).
 """
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Mapping
 
 import cv2
 import numpy as np
@@ -33,6 +32,7 @@ import torch
 from ..errors import DprDataError
 from ..shards.decode import DecodeError, decode_member
 from ..shards.manifest import STATE_ONLY, state_only
+from .features import FeatureTable
 from .pretrain import MEAN, STD
 from .root import ShardRoot
 from .stream import ShardLoader
@@ -64,7 +64,7 @@ def random_shift(view: np.ndarray, pad: int, dy: int, dx: int) -> np.ndarray:
 
 class BCTransform:
     def __init__(self, manifest_extra: dict, stats: dict | None, depth: bool = False, shift: int = 0,
-                 features: Mapping[str, np.ndarray] | None = None):
+                 features: FeatureTable | None = None):
         self.cameras = list(manifest_extra["cameras"])
         self.groups = [(g["name"], g["start"], g["stop"]) for g in manifest_extra["proprio_groups"]]
         self.action_dim = int(manifest_extra["action_dim"])
@@ -130,7 +130,7 @@ class BCTransform:
 
     def __call__(self, key: str, members: dict[str, bytes], rng: np.random.Generator) -> dict:
         if self.features is not None:
-            return {"key": key, "features": self._features(key), **self._state(members)}
+            return self._from_table(key)
         names = [f"{cam}.png" for cam in self.cameras] + ([f"{cam}.depth.png" for cam in self.cameras] if self.depth else [])
         for name in names:
             if name not in members:
@@ -147,22 +147,22 @@ class BCTransform:
         return {"key": key, **out, "action": self._action(members)}
 
     def _action(self, members: dict[str, bytes]) -> np.ndarray:
-        action = decode_member("npy", members["action.npy"]).astype(np.float32)
+        return self._normalized_action(decode_member("npy", members["action.npy"]))
+
+    def _normalized_action(self, action: np.ndarray) -> np.ndarray:
+        action = np.asarray(action, np.float32)
         if self.stats is not None:
             action = (action - self.action_norm[0]) / self.action_norm[1]
         return action
 
-    def _features(self, key: str) -> np.ndarray:
+    def _from_table(self, key: str) -> dict:
         try:
-            return self.features[key]
+            features, flat, goal, action = self.features[key], *self.features.state(key)
         except KeyError:
-            raise DecodeError(f"sample {key} is not in the feature cache") from None
-
-    def _state(self, members: dict[str, bytes]) -> dict:
-        """proprio, goal and action of one step, as __call__ gives them with the images."""
-        proprio, goal = self.normalized_state(decode_member("npy", members["proprio.npy"]),
-                                              decode_member("npy", members["goal.npy"]))
-        return {"proprio": proprio, "goal": goal, "action": self._action(members)}
+            raise DecodeError(f"sample {key} is not in the feature table") from None
+        proprio, goal = self.normalized_state(flat, goal)
+        return {"key": key, "features": features, "proprio": proprio, "goal": goal,
+                "action": self._normalized_action(action)}
 
 
 def collate(samples: list[dict]) -> dict:
@@ -191,13 +191,13 @@ def read_stats(root: str | os.PathLike | ShardRoot) -> dict:
 
 def bc_loader(path: str | os.PathLike, split: str = "train", *, batch_size: int, seed: int = 0, num_workers: int = 0,
               normalize: bool = True, depth: bool = False, shift: int = 0,
-              features: Mapping[str, np.ndarray] | None = None, **kwargs) -> ShardLoader:
+              features: FeatureTable | None = None, **kwargs) -> ShardLoader:
     """A resumable, DDP-aware loader of BC batches from OUT/<task>, a local folder or an fsspec URL (see the
-    module doc; shift: the random-shift augmentation's pad in pixels, 0 for none; features: cached encoder
-    outputs by sample key, batched in place of the images)."""
+    module doc; shift: the random-shift augmentation's pad in pixels, 0 for none; features: a FeatureTable of the
+    split, read in place of its shards and batched in place of the images)."""
     root = ShardRoot(path)
     loader = ShardLoader(root, split, None, collate, batch_size=batch_size, seed=seed, num_workers=num_workers,
-                         kind="maniskill-demos", **kwargs)
+                         kind="maniskill-demos", reader=features.read_span if features is not None else None, **kwargs)
     stats = read_stats(root) if normalize else None  # after the manifest: a wrong folder is named as such
     check_has_images(loader.manifest.model_extra, root)
     if depth and not loader.manifest.model_extra.get("depth"):

@@ -62,9 +62,11 @@ class _Stream(IterableDataset):
     def __init__(self, root: ShardRoot, shards: list[tuple[str, int]], transform: Callable[[str, dict, np.random.Generator], dict],
                  collate: Callable[[list[dict]], dict], *, batch_size: int, seed: int, epoch: int, rank: int,
                  world_size: int, num_workers: int, mode: str, shuffle: bool, shuffle_buffer: int,
-                 skip_batches: list[int], on_error: str, errors, worker_offset: int = 0):
+                 skip_batches: list[int], on_error: str, errors, worker_offset: int = 0,
+                 reader: Callable[[ShardRoot, ShardSpan], Iterator[tuple[str, dict[str, bytes]]]] = iter_span):
         super().__init__()
         self.root, self.shards, self.transform, self.collate = root, shards, transform, collate
+        self.reader = reader
         self.batch_size, self.seed, self.epoch = batch_size, seed, epoch
         self.rank, self.world_size, self.num_workers = rank, world_size, num_workers
         self.mode, self.shuffle, self.shuffle_buffer = mode, shuffle, shuffle_buffer
@@ -135,7 +137,7 @@ class _Stream(IterableDataset):
         for span in spans:
             seen = 0
             try:
-                for key, members in iter_span(self.root, span):
+                for key, members in self.reader(self.root, span):
                     seen += 1
                     try:
                         sample = self.transform(key, members, rng)
@@ -165,14 +167,17 @@ class ShardLoader:
     """An epoch-aware, resumable loader over one split of a dpr-data output.
 
     Iterating yields `batches_per_epoch` batches for this rank; call `set_epoch(e)` (or let it advance:
-    each full pass increments the epoch). Epoch length in samples per rank: see plan.py.
+    each full pass increments the epoch). Epoch length in samples per rank: see plan.py. `reader` replaces the
+    tar reader (iter_span) with another source of the same samples in the same order (BC's cached features: the
+    same plan and shuffle, no shard read).
     """
 
     def __init__(self, path: str | os.PathLike, split: str, transform, collate, *, batch_size: int, seed: int = 0,
                  num_workers: int = 0, mode: Literal["drop", "pad"] = "drop", shuffle: bool = True,
                  shuffle_buffer: int = 256, on_error: Literal["skip", "raise"] = "skip", rank: int | None = None,
-                 world_size: int | None = None, kind: str | None = None, **dataloader_kwargs: Any):
+                 world_size: int | None = None, kind: str | None = None, reader=None, **dataloader_kwargs: Any):
         self.root = ShardRoot(path)
+        self.reader = reader or iter_span  # (root, span) -> (key, members) of the span's samples, in order
         self.manifest = self.root.manifest()
         check_kind(self.manifest, kind, self.root)
         if split not in self.manifest.splits or not self.manifest.splits[split].shards:
@@ -214,7 +219,7 @@ class ShardLoader:
                        epoch=self.epoch, rank=self.rank, world_size=self.world_size,
                        num_workers=max(1, self.num_workers), mode=self.mode, shuffle=self.shuffle,
                        shuffle_buffer=self.shuffle_buffer, skip_batches=skip, on_error=self.on_error,
-                       worker_offset=offset, errors=self._errors)
+                       worker_offset=offset, errors=self._errors, reader=self.reader)
 
     @property
     def batches_per_epoch(self) -> int:

@@ -40,11 +40,14 @@ class BCExpert:
 
 def dataset_of(checkpoint: Path, cfg: dict) -> Path:
     """The demos a checkpoint's observation pipeline comes from: the run's --demos, else the copy of their
-    manifest, stats and index kept in RUN/dataset (a run stays usable when the shards move)."""
+    manifest, stats and index kept in RUN/dataset (a run stays usable when the shards move). A relative --demos
+    (a shipped policy's `dataset`) is relative to the run folder."""
+    run = checkpoint.parent.parent
     demos = Path(cfg["demos"])
+    demos = demos if demos.is_absolute() else run / demos
     if (demos / "manifest.json").exists():
         return demos
-    return checkpoint.parent.parent / "dataset"
+    return run / "dataset"
 
 
 def load_expert(path: str) -> BCExpert:

@@ -2,10 +2,12 @@
 
 A frozen probe of an encoder (the protocol of R3M and CortexBench) trains only the policy after the encoder, so
 the encoder's output on each sample never changes: it is computed once, here, and the BC stream then batches it
-in place of the images (`bc_loader(features=...)`), so training runs at the head's speed.
+in place of the images (`bc_loader(features=...)`, a dpr_data FeatureTable read in place of the shards: the same
+samples in the same order), so training runs at the head's speed.
 
-    CACHE/<key>.safetensors   features (N, 512, h, w) float32 in the split's stored order, with metadata:
-                              keys (the N sample keys, JSON) and identity (what the key hashes, JSON)
+    CACHE/<key>.safetensors   features (N, 512, h, w), proprio (N, D), goal (N, g), action (N, a) float32 in the
+                              split's stored order (the shards' state, not normalised), with metadata: keys (the N
+                              sample keys, JSON) and identity (what the key hashes, JSON)
 
 The key is the SHA-256 of the identity: the split's shards (their SHA-256 from the manifest), the encoder's
 weights (every tensor of its state, BN statistics included) and the image transform (cameras and their order,
@@ -28,10 +30,11 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 from tqdm import tqdm
 
-from dpr_data.loaders import DataError, ShardRoot, bc_loader
+from dpr_data.loaders import DataError, FeatureTable, ShardRoot, bc_loader
 
 log = logging.getLogger(__name__)
 FORMAT = "dpr-bc-features/1"
+ARRAYS = ("features", "proprio", "goal", "action")  # the tensors of a cache file
 
 
 def default_cache_dir() -> Path:
@@ -47,22 +50,6 @@ def tensors_digest(state: dict[str, torch.Tensor]) -> str:
         h.update(f"{k}|{v.dtype}|{tuple(v.shape)}|".encode())
         h.update(v.reshape(-1).view(torch.uint8).numpy().tobytes() if v.numel() else b"")
     return h.hexdigest()
-
-
-class FeatureTable:
-    """Sample key -> its feature map (a numpy view into one (N, ...) array)."""
-
-    def __init__(self, keys: list[str], features: np.ndarray, path: Path | None = None):
-        if len(keys) != len(features):
-            raise ValueError(f"{path}: {len(keys)} keys for {len(features)} feature maps")
-        self.keys, self.features, self.path = keys, features, path
-        self.index = {k: i for i, k in enumerate(keys)}
-
-    def __getitem__(self, key: str) -> np.ndarray:
-        return self.features[self.index[key]]
-
-    def __len__(self) -> int:
-        return len(self.keys)
 
 
 def split_exists(demos: str | os.PathLike, split: str) -> bool:
@@ -85,7 +72,7 @@ def cache_path(cache_dir: Path, ident: dict) -> Path:
     return Path(cache_dir) / f"{key[:32]}.safetensors"
 
 
-def read_table(path: Path, ident: dict) -> FeatureTable:
+def read_table(path: Path, ident: dict, shards: list[tuple[str, int]]) -> FeatureTable:
     """A cache file, checked against the identity its name stands for (one-line DataError otherwise)."""
     fix = "delete it and rerun to rebuild it"
     try:
@@ -95,28 +82,29 @@ def read_table(path: Path, ident: dict) -> FeatureTable:
                 raise DataError(f"{path}: a feature cache of another dataset, encoder or image transform than its "
                                 f"name says ({fix})")
             keys = json.loads(meta["keys"])
-            features = f.get_tensor("features")
+            arrays = {k: f.get_tensor(k) for k in ARRAYS}
     except (SafetensorError, OSError, KeyError, ValueError) as e:
         if isinstance(e, DataError):
             raise
         raise DataError(f"{path}: not a readable feature cache, truncated or damaged ({type(e).__name__}: "
                         f"{str(e).splitlines()[0] if str(e) else ''}; {fix})") from None
-    if len(keys) != ident["samples"] or features.shape[0] != len(keys):
-        raise DataError(f"{path}: {features.shape[0]} feature maps for {len(keys)} keys, the split has "
-                        f"{ident['samples']} samples ({fix})")
-    return FeatureTable(keys, features, path)
+    try:
+        return FeatureTable(keys, **arrays, shards=shards, where=str(path))
+    except DataError as e:
+        raise DataError(f"{e} ({fix})") from None
 
 
 @torch.no_grad()
 def build_table(demos: str | os.PathLike, split: str, encoder: torch.nn.Module, depth: bool, device: torch.device,
                 batch_size: int = 64, progress: bool = True) -> FeatureTable:
     """Run the encoder (eval mode) over every sample of the split, in stored order, on the images the trainer's
-    un-augmented stream gives (batches of one sample: none is dropped)."""
+    un-augmented stream gives (batches of one sample: none is dropped), and keep each step's state beside."""
     loader = bc_loader(demos, split, batch_size=1, depth=depth, normalize=False, shuffle=False, rank=0, world_size=1,
                        on_error="raise")
     was_training = encoder.training
     encoder.eval()
     keys, chunks, images = [], [], []
+    state = {"proprio": [], "goal": [], "action": []}
     bar = tqdm(total=loader.samples_per_epoch, unit="sample", desc=f"features {split}", disable=not progress,
                dynamic_ncols=True)
 
@@ -128,31 +116,34 @@ def build_table(demos: str | os.PathLike, split: str, encoder: torch.nn.Module, 
     for b in loader:
         keys.extend(b["key"])
         images.append(b["images"])
+        state["proprio"].append(torch.cat(list(b["proprio"].values()), dim=1))  # the groups tile the flat vector
+        state["goal"].append(b["goal"])
+        state["action"].append(b["action"])
         if len(images) == batch_size:
             flush()
     if images:
         flush()
     bar.close()
     encoder.train(was_training)
-    return FeatureTable(keys, torch.cat(chunks).numpy())
+    arrays = {"features": torch.cat(chunks), **{k: torch.cat(v).float() for k, v in state.items()}}
+    return FeatureTable(keys, **{k: v.numpy() for k, v in arrays.items()}, shards=loader.shards)
 
 
 def cached_features(demos: str | os.PathLike, split: str, encoder: torch.nn.Module, image_identity: dict,
                     depth: bool, device: torch.device, cache_dir: Path | None = None, progress: bool = True) -> FeatureTable:
     """The split's features under `encoder`: read from the cache when it holds them, else computed and stored."""
     ident = identity(demos, split, encoder, image_identity)
+    shards = [(s.path, s.num_samples) for s in ShardRoot(demos).manifest().splits[split].shards]
     path = cache_path(Path(cache_dir) if cache_dir else default_cache_dir(), ident)
     if path.exists():
-        table = read_table(path, ident)
+        table = read_table(path, ident, shards)
         log.info("features of %s/%s read from the cache %s", demos, split, path)
         return table
     table = build_table(demos, split, encoder, depth, device, progress=progress)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
-    save_file({"features": torch.from_numpy(table.features)}, str(tmp),
+    save_file({k: torch.from_numpy(np.ascontiguousarray(getattr(table, k))) for k in ARRAYS}, str(tmp),
               metadata={"identity": json.dumps(ident, sort_keys=True), "keys": json.dumps(table.keys)})
     os.replace(tmp, path)
-    table.path = path
     log.info("features of %s/%s cached in %s", demos, split, path)
     return table
-

@@ -111,3 +111,50 @@ def test_random_shift_moves_each_view_alone_and_its_depth_with_it(rgbd_dir):
             assert hits, (i, top)  # RGB and depth found at one offset together
     with pytest.raises(ValueError, match="shift"):
         bc_loader(task_dir, "train", batch_size=8, shift=-1)
+
+
+def _table(task_dir, split="train"):
+    """A FeatureTable of the split's state (read through the stream) and stand-in features (a number per sample)."""
+    from dpr_data.loaders import FeatureTable
+
+    L = bc_loader(task_dir, split, batch_size=1, normalize=False, shuffle=False)
+    rows = list(L)
+    keys = [b["key"][0] for b in rows]
+    proprio = np.concatenate([torch.cat(list(b["proprio"].values()), 1).numpy() for b in rows])
+    goal = np.concatenate([b["goal"].numpy() for b in rows])
+    action = np.concatenate([b["action"].numpy() for b in rows])
+    feats = np.arange(len(keys), dtype=np.float32)[:, None, None, None] * np.ones((1, 2, 1, 1), np.float32)
+    return FeatureTable(keys, feats, proprio, goal, action, shards=L.shards)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_feature_table_streams_the_same_samples_in_the_same_order_as_the_shards(task_dir, workers):
+    table = _table(task_dir)
+    for seed, epoch in ((0, 0), (3, 1)):
+        plain = bc_loader(task_dir, "train", batch_size=4, seed=seed, num_workers=workers)
+        cached = bc_loader(task_dir, "train", batch_size=4, seed=seed, num_workers=workers, features=table)
+        plain.set_epoch(epoch)
+        cached.set_epoch(epoch)
+        a, b = list(plain), list(cached)
+        assert [x["key"] for x in a] == [x["key"] for x in b] and len(a) == len(plain)
+        for x, y in zip(a, b):
+            assert "images" not in y and y["features"].shape == (4, 2, 1, 1)
+            assert [int(v) for v in y["features"][:, 0, 0, 0]] == [table.index[k] for k in y["key"]]
+            for k in ("goal", "action"):
+                torch.testing.assert_close(x[k], y[k])  # normalised alike
+            for g in x["proprio"]:
+                torch.testing.assert_close(x["proprio"][g], y["proprio"][g])
+
+
+def test_a_feature_table_that_does_not_fit_its_split_is_one_error(task_dir):
+    from dpr_data.errors import DprDataError
+    from dpr_data.loaders import FeatureTable
+
+    t = _table(task_dir)
+    with pytest.raises(DprDataError, match=r"keys, but \d+ features"):
+        FeatureTable(t.keys, t.features[:-1], t.proprio, t.goal, t.action, shards=[("x", len(t))])
+    with pytest.raises(DprDataError, match="appears twice"):
+        FeatureTable(t.keys[:-1] + t.keys[:1], t.features, t.proprio, t.goal, t.action, shards=[("x", len(t))])
+    val = _table(task_dir, "val")  # another split's table: its shards are not this split's
+    with pytest.raises(DprDataError, match="holds no shard"):
+        next(iter(bc_loader(task_dir, "train", batch_size=2, features=val, on_error="raise")))

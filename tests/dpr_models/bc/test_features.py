@@ -28,9 +28,13 @@ def weights(tmp_path_factory):
     return out
 
 
-def bc(demos, out, encoder, cache, *extra) -> int:
-    return main(["bc", "--demos", str(demos), "--out", str(out), *FAST, "--eval-every", "0", "--encoder", str(encoder),
-                 "--encoder-mode", "frozen", "--feature-cache", str(cache), *extra])
+ONE_EPOCH = [a if a != "2" or FAST[i - 1] != "--epochs" else "1" for i, a in enumerate(FAST)]
+
+
+def bc(demos, out, encoder, cache, *extra, epochs: int = 1) -> int:
+    return main(["bc", "--demos", str(demos), "--out", str(out), *(FAST if epochs == 2 else ONE_EPOCH),
+                 "--eval-every", "0", "--encoder", str(encoder), "--encoder-mode", "frozen", "--feature-cache",
+                 str(cache), *extra])
 
 
 def losses(run) -> list[tuple[float, float]]:
@@ -39,9 +43,9 @@ def losses(run) -> list[tuple[float, float]]:
 
 def test_a_cached_frozen_run_is_the_run_that_computes_the_features_at_every_step(demos, weights, tmp_path, caplog):
     cache = tmp_path / "cache"
-    assert bc(demos, tmp_path / "plain", weights[0], cache, "--no-cache-features") == 0
+    assert bc(demos, tmp_path / "plain", weights[0], cache, "--no-cache-features", epochs=2) == 0
     assert not cache.exists()  # nothing cached when asked not to
-    assert bc(demos, tmp_path / "cached", weights[0], cache) == 0
+    assert bc(demos, tmp_path / "cached", weights[0], cache, epochs=2) == 0
     files = sorted(cache.glob("*.safetensors"))
     assert len(files) == 2  # train and val
     a, b = losses(tmp_path / "plain"), losses(tmp_path / "cached")
@@ -110,7 +114,7 @@ def test_a_truncated_or_foreign_cache_is_one_line_and_left_as_it_is(demos, weigh
 
 
 def test_a_frozen_scratch_encoder_is_refused_unless_random_features_are_asked_for(demos, tmp_path, capsys):
-    args = ["bc", "--demos", str(demos), *FAST, "--eval-every", "0", "--encoder-mode", "frozen",
+    args = ["bc", "--demos", str(demos), *ONE_EPOCH, "--eval-every", "0", "--encoder-mode", "frozen",
             "--feature-cache", str(tmp_path / "cache")]
     assert main([*args, "--out", str(tmp_path / "a")]) == 1
     err = capsys.readouterr().err.strip().splitlines()

@@ -14,7 +14,8 @@ import tyro
 from dpr_models.rl.config import RLConfig
 
 REPO = Path(__file__).resolve().parents[3]
-SHIPPED = sorted(p.parent for p in (REPO / "experts").glob("*/config.json"))
+SHIPPED = sorted(p.parent for p in (REPO / "experts").glob("*/config.json")
+                 if json.loads(p.read_text()).get("kind") == "dpr-rl-expert")  # the visual policies: tests/dpr_models/bc
 
 
 def readme_command(task: str) -> list[str]:

@@ -1,0 +1,88 @@
+"""The visual policy shipped in experts/PickCube-v1-bc/: its config is the documented command, it evaluates and acts
+as collect-demos' expert in the real simulator, and it replays its recorded held-out episodes."""
+
+from __future__ import annotations
+
+import json
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+import tyro
+
+from dpr_models.bc.config import BCConfig
+
+REPO = Path(__file__).resolve().parents[3]
+POLICY = REPO / "experts" / "PickCube-v1-bc"
+DOC = REPO / "README.md"
+pytestmark = pytest.mark.skipif(not (POLICY / "config.json").is_file(), reason=f"no shipped policy at {POLICY}")
+
+
+def documented_command() -> list[str]:
+    text = DOC.read_text()
+    block = text[text.index("### The shipped visual policy"):]
+    lines = [m.group(1) for m in re.finditer(r"^(dpr-train bc --demos \S+ --out \S+ .*)$", block, re.M)]
+    assert len(lines) == 1, f"{DOC} gives {len(lines)} bc commands for the shipped policy"
+    return shlex.split(lines[0])[2:]
+
+
+def test_the_shipped_config_is_the_documented_command_and_holds_no_machine_paths():
+    saved = json.loads((POLICY / "config.json").read_text())
+    cfg = tyro.cli(BCConfig, args=documented_command())
+    for key, value in cfg.to_json().items():
+        if key in ("demos", "out", "progress", "resume", "device", "feature_cache"):
+            assert key not in saved or (key == "demos" and saved[key] == "dataset"), key
+            continue
+        assert saved[key] == value, f"{key} is {saved[key]!r} in config.json, {value!r} in {DOC.name}"
+    text = (POLICY / "config.json").read_text() + (POLICY / "checkpoints" / "best" / "config.json").read_text()
+    assert "/work/" not in text and "/home/" not in text and "/tmp/" not in text
+
+
+def test_the_weights_are_half_precision_and_load_into_the_float32_policy():
+    from safetensors.torch import load_file
+
+    from dpr_models.bc.evaluate import load_policy
+
+    state = load_file(str(POLICY / "checkpoints" / "best" / "model.safetensors"))
+    assert {v.dtype for v in state.values() if v.is_floating_point()} == {__import__("torch").float16}
+    policy, cfg = load_policy(POLICY / "checkpoints" / "best")
+    assert next(policy.parameters()).dtype.is_floating_point and cfg["spec"]["in_channels"] == 3
+
+
+def test_it_replays_its_recorded_held_out_episodes_ending_at_their_first_success():
+    """Two of the documented 100 held-out episodes (one success, one failure where there is one), rolled out again:
+    per seed the CPU simulator and the policy give the same episode, so the same outcome and first success step."""
+    import torch
+
+    from dpr_data.loaders import OnlineObservations
+    from dpr_models.bc.evaluate import load_policy, run_episodes
+
+    recorded = json.loads((POLICY / "eval-heldout-seed1.json").read_text())
+    eps = recorded["per_episode"]
+    pick = [next(e for e in eps if e["success_once"])] + [e for e in eps if not e["success_once"]][:1]
+    policy, _ = load_policy(POLICY / "checkpoints" / "best")
+    obs = OnlineObservations(POLICY / "dataset")
+    env = obs.make_env(recorded["max_episode_steps"])
+    torch.set_num_threads(1)  # as the evaluation ran (one thread per env process)
+    try:
+        got, _ = run_episodes(policy, obs, env, [e["seed"] for e in pick], torch.device("cpu"), end_at_success=True)
+    finally:
+        env.close()
+    for want, have in zip(pick, got):
+        assert (have["success_once"], have["first_success_step"]) == (want["success_once"], want["first_success_step"])
+        assert have["steps"] == (have["first_success_step"] if have["success_once"] else recorded["max_episode_steps"])
+        assert have["success_at_end"] is None
+
+
+def test_collect_demos_with_the_shipped_policy_as_expert(tmp_path):
+    from dpr_data.loaders import demo_trajectories
+    from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
+
+    manifest = json.loads((POLICY / "dataset" / "manifest.json").read_text())
+    m = collect_demos(CollectDemosConfig(task="PickCube-v1", out=tmp_path, expert=f"policy:{POLICY}", num_trajectories=1,
+                                         image_size=manifest["image_size"], max_episode_steps=manifest["max_episode_steps"],
+                                         max_attempts=10, progress=False))
+    assert m.model_extra["trajectories"] == 1 and m.model_extra["expert"] == f"policy:{POLICY}"
+    demos = demo_trajectories(tmp_path / "PickCube-v1", "train")
+    assert all(t.success for t in demos.trajectories)
