@@ -117,7 +117,8 @@ PRESETS = {
     # the paper reports two runs per cell (--seeds to change)
     "paper": Preset(tasks=("PickCube-v1", "StackCube-v1", "PickSingleYCB-v1", *MS2_SOFT_BODY), methods=METHODS,
                     proprio=("inject", "none"), seeds=(0, 1), trajectories=1000, image_size=128,
-                    pretrain=(), bc=("--epochs", "400", "--eval-every", "40", "--episodes", "100", "--workers", "8")),
+                    pretrain=(), bc=("--epochs", "400", "--eval-every", "40", "--episodes", "100", "--workers", "8",
+                                     "--end-at-success")),  # ManiSkill 2's protocol, the paper's
 }
 
 

@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from tables import print_table  # noqa: E402
 
 COLUMNS = ("env_steps", "seconds", "success_rate")  # a dapg run's metrics.csv
-BC_COLUMNS = ("epoch", "seconds", "success_rate")  # a bc run's
+BC_COLUMNS = ("epoch", "success_rate")  # a bc run's (runs from before its `seconds` column plot without hours)
 PROGRESS = {"env_steps": ("env steps", 1e6, "env steps (millions)"), "epochs": ("epochs", 1, "epochs")}
 
 

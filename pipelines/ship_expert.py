@@ -9,8 +9,11 @@ TensorBoard events and the other checkpoints (a shipped expert acts; it is not r
 
 A `dpr-train bc` run -> experts/<task>-bc/: the same files, evals/ (every online evaluation), and
 checkpoints/best/model.safetensors in half precision (float16: half the bytes; `dpr-train eval` and
-`collect-demos --expert policy:` load it into the float32 policy). The configs name the demos as `dataset` (the copy
-beside them) and keep no run-time flags (out, progress, resume, device, the feature cache's folder).
+`collect-demos --expert policy:` load it into the float32 policy; the run's own evaluations were of its float32
+weights). The configs name the demos as `dataset` (the copy beside them), a pretrained encoder by its file name
+alone (its weights are in the checkpoint), and leave out where and how the run ran (dpr_models.bc.config.MACHINE:
+out, progress, resume, device, the feature cache's folder); the evaluations name their checkpoint relative to the
+folder.
 """
 
 from __future__ import annotations
@@ -20,11 +23,22 @@ import json
 import shutil
 from pathlib import Path
 
-RUNTIME = ("out", "progress", "resume", "device", "feature_cache")  # how a bc run ran, not what it is
-
 
 def _bc_config(cfg: dict) -> dict:
-    return {**{k: v for k, v in cfg.items() if k not in RUNTIME}, "demos": "dataset"}
+    from dpr_models.bc.config import MACHINE
+
+    out = {**{k: v for k, v in cfg.items() if k not in MACHINE}, "demos": "dataset"}
+    enc = out.get("policy", {}).get("encoder")
+    if enc not in (None, "scratch", "random"):
+        out["policy"] = {**out["policy"], "encoder": Path(enc).name}
+    return out
+
+
+def _relative_eval(path: Path) -> None:
+    res = json.loads(path.read_text())
+    res["checkpoint"] = f"checkpoints/{Path(res['checkpoint']).name}"
+    res["videos"] = [Path(v).name for v in res.get("videos", [])]
+    path.write_text(json.dumps(res, indent=1))
 
 
 def _half(src: Path, dst: Path) -> None:
@@ -39,13 +53,12 @@ def ship(run: Path, dest: Path) -> Path:
     cfg = json.loads((run / "config.json").read_text())
     best = (run / "checkpoints" / "best").resolve()
     bc = "spec" in cfg and "policy" in cfg
-    if bc:
-        task = json.loads((run / "dataset" / "manifest.json").read_text())["task"]
-        name, weights = f"{task}-bc", "model.safetensors"
-    else:
-        name, weights = cfg.get("task"), "policy.safetensors"
+    weights = "model.safetensors" if bc else "policy.safetensors"
     if not (bc or cfg.get("kind") == "dpr-rl-expert") or not (best / weights).is_file():
         raise SystemExit(f"{run}: not a dpr-train dapg or bc run with a best checkpoint")
+    if bc and not (run / "dataset" / "manifest.json").is_file():
+        raise SystemExit(f"{run}: no dataset/manifest.json (the demos' metadata a bc run keeps)")
+    name = f"{json.loads((run / 'dataset' / 'manifest.json').read_text())['task']}-bc" if bc else cfg.get("task")
     out = dest / name
     tmp = dest / f".{name}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -63,6 +76,8 @@ def ship(run: Path, dest: Path) -> Path:
         shutil.copytree(run / "evals", tmp / "evals")
         for f in (tmp / "config.json", tmp / "checkpoints" / "best" / "config.json"):
             f.write_text(json.dumps(_bc_config(json.loads(f.read_text())), indent=1, sort_keys=True))
+        for f in (tmp / "eval.json", *(tmp / "evals").glob("*.json")):
+            _relative_eval(f)
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)
     return out

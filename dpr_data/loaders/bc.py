@@ -137,6 +137,9 @@ class BCTransform:
                 raise DecodeError(f"missing member .{name}" + (" (collect the demos with --depth)" if "depth" in name else ""))
         views = [decode_member("png", members[f"{cam}.png"]) for cam in self.cameras]
         depths = [decode_member("depth.png", members[f"{cam}.depth.png"]) for cam in self.cameras] if self.depth else None
+        if depths is not None:  # at each view's size first, so a shift moves both by the same pixels
+            depths = [d if d.shape[:2] == v.shape[:2] else cv2.resize(d, v.shape[1::-1], interpolation=cv2.INTER_NEAREST)
+                      for d, v in zip(depths, views)]
         if self.shift:
             offsets = rng.integers(0, 2 * self.shift + 1, size=(len(views), 2))
             views = [random_shift(v, self.shift, *o) for v, o in zip(views, offsets)]

@@ -11,7 +11,10 @@ decoded, so an epoch costs what the policy after the encoder costs.
     table.state(key)    -> (flat proprio (D,), goal (g,), action (a,)) float32, not normalised
     table.read_span(root, span)  -> (key, {}) for samples [start, stop) of one shard: the stream's reader
 
-Rows are in the split's stored order (its shards in manifest order, each shard's samples in order).
+Rows are in the split's stored order (its shards in manifest order, each shard's samples in order). The match with
+the shard stream holds while BC's transform draws nothing from the stream's generator without images (it draws
+only the random shift, which cached features never have): a transform that drew random numbers for the state would
+shuffle the two streams apart.
 """
 
 from __future__ import annotations

@@ -33,7 +33,7 @@ class EvalOptions:
     """held-out: seeds no demo started from (OnlineObservations.eval_seeds); train: the train demos' own start seeds
     (the first --episodes of them), to tell closed-loop drift from a broken pipeline: a policy that fails from the
     very scenes it was trained on has not learnt them, one that succeeds there but not on held-out seeds generalises
-    poorly."""
+    poorly. CPU simulator only (a GPU batch is seeded as a whole)."""
     sim_backend: Literal["physx_cpu", "physx_cuda"] = "physx_cpu"
     """physx_cpu: `workers` processes of one env; physx_cuda: all episodes as one batch of GPU envs."""
     save_videos: int = 0
@@ -47,12 +47,17 @@ class EvalOptions:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.max_episode_steps < 0 or self.save_videos < 0:
             raise ValueError("--max-episode-steps and --save-videos must be >= 0")
+        if self.seeds == "train" and self.sim_backend == "physx_cuda":
+            raise ValueError("--seeds train replays the demos' own scenes, one seed per episode: ManiSkill seeds a "
+                             "batch of GPU envs as a whole, so it needs --sim-backend physx_cpu")
 
 
 # what a --resume may change: how the run executes, not what it computes
 RESUMABLE = ("resume", "progress", "device", "num_workers", "evaluation", "eval_every", "cache_features",
              "feature_cache")
 SHIFT = 4  # --random-shift's default with a trained encoder (pixels)
+# where and how a run ran, not what it computes: left out of a shipped policy's config (pipelines/ship_expert.py)
+MACHINE = ("out", "progress", "resume", "device", "feature_cache")
 
 
 @dataclass(frozen=True)

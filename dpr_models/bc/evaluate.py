@@ -8,8 +8,8 @@ list for every method evaluated on a dataset; with seeds="train", from the train
   success_at_end   solved at the last step
 With end_at_success (ManiSkill 2's protocol) an episode ends at its first success instead: success_once is the
 same per seed (the steps before it are the same), success_at_end is not measured (None), and `episode_end` says
-so. Also per episode: return (sum of the env's rewards over its steps), first_success_step (-1 if never) and
-steps.
+so. Also per episode: return (sum of the env's rewards over its steps), first_success_step (-1 if never), steps
+and simulated_steps (what its env ran: more than steps in a GPU batch that steps on until all have ended).
 
 CPU simulator: `workers` processes, one env each, seeds dealt round-robin (results are per seed, so they do
 not depend on the number of workers; the policy runs on the CPU there, one thread, in every process).
@@ -98,6 +98,7 @@ def run_episodes(policy: BCPolicy, obs: OnlineObservations, env, seeds: list[int
         ret = np.zeros(n_env)
         success = np.zeros(n_env, bool)
         frames = {s: [] for s in batch_seeds if s in record}
+        simulated = 0  # env steps this batch ran (a batched env steps on past an episode's end)
         for t in range(horizon):
             b = obs.batch(raw, env)
             for i, s in enumerate(batch_seeds):
@@ -107,6 +108,7 @@ def run_episodes(policy: BCPolicy, obs: OnlineObservations, env, seeds: list[int
                 x = to_device(b, device)
                 action = obs.action(policy(x["images"], x["proprio"], x["goal"]))
             raw, reward, _, _, info = env.step(torch.from_numpy(action) if n_env > 1 else action[0])
+            simulated += 1
             running = ~once if end_at_success else np.ones(n_env, bool)  # episodes this step belongs to
             success = np.asarray(torch.as_tensor(info.get("success", False)).cpu()).reshape(-1).astype(bool)
             success = np.broadcast_to(success, (n_env,))
@@ -120,7 +122,7 @@ def run_episodes(policy: BCPolicy, obs: OnlineObservations, env, seeds: list[int
             results.append({"seed": int(s), "success_once": bool(once[i]),
                             "success_at_end": None if end_at_success else bool(success[i]),
                             "return": float(ret[i]), "first_success_step": int(first[i]),
-                            "steps": int(first[i]) if ended else horizon})
+                            "steps": int(first[i]) if ended else horizon, "simulated_steps": simulated})
         videos.update(frames)
         if bar is not None:
             bar.update(len(batch_seeds))
@@ -209,6 +211,6 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike,
         "episodes": len(episodes), "max_episode_steps": obs.horizon(opts.max_episode_steps or None),
         "seeds": seeds, "seed_set": opts.seeds, "eval_seed": opts.eval_seed, "sim_backend": opts.sim_backend, "workers": opts.workers,
         "seeding": "per episode" if opts.sim_backend == "physx_cpu" else "per batch (ManiSkill GPU envs)",
-        "seconds": seconds, "env_steps_per_s": sum(e["steps"] for e in episodes) / seconds,
+        "seconds": seconds, "env_steps_per_s": sum(e["simulated_steps"] for e in episodes) / seconds,
         "per_episode": episodes, "videos": video_files,
     }

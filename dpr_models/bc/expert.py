@@ -10,6 +10,7 @@ import torch
 
 from dpr_data.loaders import OnlineObservations, check_has_images
 
+from ..checkpoint import run_folder
 from ..devices import to_device
 from .evaluate import load_policy, resolve_checkpoint
 
@@ -42,7 +43,7 @@ def dataset_of(checkpoint: Path, cfg: dict) -> Path:
     """The demos a checkpoint's observation pipeline comes from: the run's --demos, else the copy of their
     manifest, stats and index kept in RUN/dataset (a run stays usable when the shards move). A relative --demos
     (a shipped policy's `dataset`) is relative to the run folder."""
-    run = checkpoint.parent.parent
+    run = run_folder(checkpoint)
     demos = Path(cfg["demos"])
     demos = demos if demos.is_absolute() else run / demos
     if (demos / "manifest.json").exists():

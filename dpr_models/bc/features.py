@@ -3,7 +3,8 @@
 A frozen probe of an encoder (the protocol of R3M and CortexBench) trains only the policy after the encoder, so
 the encoder's output on each sample never changes: it is computed once, here, and the BC stream then batches it
 in place of the images (`bc_loader(features=...)`, a dpr_data FeatureTable read in place of the shards: the same
-samples in the same order), so training runs at the head's speed.
+samples in the same order), so training runs at the head's speed. Features are float32, computed on the run's device
+without autocast (an uncached run under --bf16 computes them in bf16: the two agree to bf16's precision).
 
     CACHE/<key>.safetensors   features (N, 512, h, w), proprio (N, D), goal (N, g), action (N, a) float32 in the
                               split's stored order (the shards' state, not normalised), with metadata: keys (the N
@@ -22,6 +23,7 @@ import hashlib
 import json
 import logging
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -78,16 +80,15 @@ def read_table(path: Path, ident: dict, shards: list[tuple[str, int]]) -> Featur
     try:
         with safe_open(str(path), framework="np") as f:
             meta = f.metadata() or {}
-            if json.loads(meta.get("identity", "null")) != ident:
-                raise DataError(f"{path}: a feature cache of another dataset, encoder or image transform than its "
-                                f"name says ({fix})")
+            saved = json.loads(meta.get("identity", "null"))
             keys = json.loads(meta["keys"])
             arrays = {k: f.get_tensor(k) for k in ARRAYS}
     except (SafetensorError, OSError, KeyError, ValueError) as e:
-        if isinstance(e, DataError):
-            raise
         raise DataError(f"{path}: not a readable feature cache, truncated or damaged ({type(e).__name__}: "
                         f"{str(e).splitlines()[0] if str(e) else ''}; {fix})") from None
+    if saved != ident:
+        raise DataError(f"{path}: a feature cache of another dataset, encoder or image transform than its name says "
+                        f"({fix})")
     try:
         return FeatureTable(keys, **arrays, shards=shards, where=str(path))
     except DataError as e:
@@ -103,13 +104,18 @@ def build_table(demos: str | os.PathLike, split: str, encoder: torch.nn.Module, 
                        on_error="raise")
     was_training = encoder.training
     encoder.eval()
-    keys, chunks, images = [], [], []
+    n = loader.samples_per_epoch
+    keys, images, features = [], [], None  # features: (N, ...) allocated at the first batch's shape
     state = {"proprio": [], "goal": [], "action": []}
-    bar = tqdm(total=loader.samples_per_epoch, unit="sample", desc=f"features {split}", disable=not progress,
-               dynamic_ncols=True)
+    bar = tqdm(total=n, unit="sample", desc=f"features {split}", disable=not progress, dynamic_ncols=True)
 
     def flush():
-        chunks.append(encoder(torch.cat(images).to(device)).float().cpu())
+        nonlocal features
+        z = encoder(torch.cat(images).to(device)).float().cpu()
+        if features is None:
+            features = torch.empty((n, *z.shape[1:]), dtype=torch.float32)
+        done = len(keys) - len(images)
+        features[done:done + len(z)] = z
         bar.update(len(images))
         images.clear()
 
@@ -125,7 +131,7 @@ def build_table(demos: str | os.PathLike, split: str, encoder: torch.nn.Module, 
         flush()
     bar.close()
     encoder.train(was_training)
-    arrays = {"features": torch.cat(chunks), **{k: torch.cat(v).float() for k, v in state.items()}}
+    arrays = {"features": features, **{k: torch.cat(v).float() for k, v in state.items()}}
     return FeatureTable(keys, **{k: v.numpy() for k, v in arrays.items()}, shards=loader.shards)
 
 
@@ -140,10 +146,19 @@ def cached_features(demos: str | os.PathLike, split: str, encoder: torch.nn.Modu
         log.info("features of %s/%s read from the cache %s", demos, split, path)
         return table
     table = build_table(demos, split, encoder, depth, device, progress=progress)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file({k: torch.from_numpy(np.ascontiguousarray(getattr(table, k))) for k in ARRAYS}, str(tmp),
-              metadata={"identity": json.dumps(ident, sort_keys=True), "keys": json.dumps(table.keys)})
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        # a name of its own: two runs building the same cache at once each write theirs, the last rename wins
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            save_file({k: torch.from_numpy(np.ascontiguousarray(getattr(table, k))) for k in ARRAYS}, tmp,
+                      metadata={"identity": json.dumps(ident, sort_keys=True), "keys": json.dumps(table.keys)})
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    except (OSError, SafetensorError) as e:  # a full disk, a read-only cache folder
+        raise DataError(f"{path}: the feature cache could not be written ({type(e).__name__}: {e})") from None
     log.info("features of %s/%s cached in %s", demos, split, path)
     return table

@@ -3,7 +3,8 @@
 
     RUN/config.json         the resolved config, plus the policy's spec (group sizes, goal, action, channels)
     RUN/metrics.csv, tb/    per epoch: train_loss, val_loss, lr, samples_per_s, success_rate (when evaluated),
-                            seconds (the run's wall time so far, over its resumes)
+                            seconds (the run's wall time so far: set-up, feature caching, training, evaluation;
+                            summed over its resumes)
     RUN/evals/epoch-NNNN.json  each online evaluation (see evaluate.py)
     RUN/eval.json           the best evaluation so far (success_rate, episodes, seeds, per-episode results)
     RUN/checkpoints/<epoch>/  config.json + model/encoder/optimizer/rng safetensors + state.json;
@@ -70,6 +71,7 @@ def validation_loss(policy: BCPolicy, loader, device: torch.device, autocast) ->
 
 def train(cfg: BCConfig) -> dict:
     """Run (or resume) BC; returns the last epoch's metrics."""
+    t0 = time.perf_counter()
     device = resolve_device(cfg.device)
     out, ckpts = Path(cfg.out), Path(cfg.out) / "checkpoints"
     torch.manual_seed(cfg.seed)
@@ -79,11 +81,27 @@ def train(cfg: BCConfig) -> dict:
     loader = bc_loader(cfg.demos, "train", shift=cfg.shift, **train_args)
     spec = loader.transform.spec()
     policy = build_policy(cfg.policy, spec).to(device)
+    optimizer = torch.optim.AdamW(policy.param_groups(cfg.lr, cfg.weight_decay))
+    config = {**cfg.to_json(), "spec": spec}
+    total = cfg.epochs * len(loader)
+    start, step, best = 0, 0, None
+    if cfg.resume:
+        if not (ckpts / "last").exists():
+            raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
+        saved = json.loads((ckpts / "last" / "config.json").read_text())
+        saved.setdefault("random_shift", 0)  # a run from before the option trained on unshifted images
+        changed = resume_mismatch(saved, config, RESUMABLE, paths=("demos",))
+        if changed:
+            raise ValueError(f"{out}: --resume with other options than the run's: {'; '.join(changed)}")
+        state = load_checkpoint(ckpts / "last", policy, optimizer)
+        start, step, best = state["epoch"] + 1, state["step"], state.get("best")
+    elif (ckpts / "last").exists():
+        raise ValueError(f"{out}: holds checkpoints; pass --resume to continue or choose another --out")
     if cfg.policy.frozen and cfg.shift and cfg.cache_features:
         log.warning("a frozen encoder with --random-shift %d: its features differ at every step, so it runs at every "
                     "step (no feature cache)", cfg.shift)
     features = {}
-    if cfg.cached:  # computed once, or read from the cache; the stream then batches them in place of the images
+    if cfg.cached:  # computed once, or read from the cache; the stream then reads them in place of the shards
         image = loader.transform.image_identity()
         features = {split: cached_features(cfg.demos, split, policy.encoder, image, depth, device,
                                            cfg.feature_cache, cfg.progress) for split in ("train", "val")
@@ -97,21 +115,6 @@ def train(cfg: BCConfig) -> dict:
                         depth=depth, shuffle=False, features=features.get("val"))
     except ValueError as e:
         log.warning("no val loss: %s", e)
-    optimizer = torch.optim.AdamW(policy.param_groups(cfg.lr, cfg.weight_decay))
-    config = {**cfg.to_json(), "spec": spec}
-    total = cfg.epochs * len(loader)
-    start, step, best = 0, 0, None
-    if cfg.resume:
-        if not (ckpts / "last").exists():
-            raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
-        saved = json.loads((ckpts / "last" / "config.json").read_text())
-        changed = resume_mismatch(saved, config, RESUMABLE, paths=("demos",))
-        if changed:
-            raise ValueError(f"{out}: --resume with other options than the run's: {'; '.join(changed)}")
-        state = load_checkpoint(ckpts / "last", policy, optimizer)
-        start, step, best = state["epoch"] + 1, state["step"], state.get("best")
-    elif (ckpts / "last").exists():
-        raise ValueError(f"{out}: holds checkpoints; pass --resume to continue or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
     keep_dataset_metadata(Path(cfg.demos), out / "dataset")
@@ -125,8 +128,8 @@ def train(cfg: BCConfig) -> dict:
     writer = csv.DictWriter(metrics_file, METRICS)
     writer.writeheader()
     writer.writerows(kept)
-    # wall time of the run so far (training and evaluation), summed over its resumes
-    clock = time.perf_counter() - (float(kept[-1]["seconds"]) if kept and kept[-1].get("seconds") else 0.0)
+    # wall time of the run so far (set-up and feature caching, training, evaluation), summed over its resumes
+    clock = t0 - (float(kept[-1]["seconds"]) if kept and kept[-1].get("seconds") else 0.0)
     autocast = bf16_autocast(device, cfg.bf16)
     row: dict = {}
     bar = tqdm(total=total, initial=step, unit="step", desc="bc", disable=not cfg.progress, dynamic_ncols=True)

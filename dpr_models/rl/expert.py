@@ -96,6 +96,9 @@ def evaluate_run(cmd) -> tuple[dict, Path]:
     from ..devices import resolve_device
 
     opts = cmd.evaluation
+    if opts.end_at_success or opts.seeds != "held-out":
+        raise ValueError(f"{cmd.policy}: a dapg run evaluates on held-out seeds over the whole horizon; "
+                         "--end-at-success and --seeds train are for bc policies")
     ckpt = resolve(Path(cmd.policy), cmd.checkpoint)
     policy, cfg = load_state_policy(ckpt)
     run_dir = run_folder(ckpt)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import tyro
 
-from dpr_models.bc.config import BCConfig
+from dpr_models.bc.config import MACHINE, BCConfig
 
 REPO = Path(__file__).resolve().parents[3]
 POLICY = REPO / "experts" / "PickCube-v1-bc"
@@ -31,7 +31,7 @@ def test_the_shipped_config_is_the_documented_command_and_holds_no_machine_paths
     saved = json.loads((POLICY / "config.json").read_text())
     cfg = tyro.cli(BCConfig, args=documented_command())
     for key, value in cfg.to_json().items():
-        if key in ("demos", "out", "progress", "resume", "device", "feature_cache"):
+        if key in ("demos", *MACHINE):
             assert key not in saved or (key == "demos" and saved[key] == "dataset"), key
             continue
         assert saved[key] == value, f"{key} is {saved[key]!r} in config.json, {value!r} in {DOC.name}"
@@ -40,14 +40,16 @@ def test_the_shipped_config_is_the_documented_command_and_holds_no_machine_paths
 
 
 def test_the_weights_are_half_precision_and_load_into_the_float32_policy():
+    import torch
     from safetensors.torch import load_file
 
     from dpr_models.bc.evaluate import load_policy
 
     state = load_file(str(POLICY / "checkpoints" / "best" / "model.safetensors"))
-    assert {v.dtype for v in state.values() if v.is_floating_point()} == {__import__("torch").float16}
+    assert {v.dtype for v in state.values() if v.is_floating_point()} == {torch.float16}
     policy, cfg = load_policy(POLICY / "checkpoints" / "best")
-    assert next(policy.parameters()).dtype.is_floating_point and cfg["spec"]["in_channels"] == 3
+    floats = [v for v in policy.state_dict().values() if v.is_floating_point()]
+    assert floats and all(v.dtype == torch.float32 for v in floats) and cfg["spec"]["in_channels"] == 3
 
 
 def test_it_replays_its_recorded_held_out_episodes_ending_at_their_first_success():

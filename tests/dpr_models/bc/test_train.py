@@ -134,7 +134,8 @@ def test_an_env_that_cannot_start_is_one_line_in_the_main_process_or_the_workers
 
 def test_ending_episodes_at_their_first_success_keeps_success_once_per_seed(run, demos):
     """The paper's protocol: an episode that never succeeds runs the horizon either way; success_once is the same
-    per seed, success_at_end is not measured (a succeeding policy's shorter episodes: tests/pipelines/test_shipped)."""
+    per seed, success_at_end is not measured (a succeeding policy's shorter episodes: tests/dpr_models/bc/test_shipped.py;
+    a batch of GPU envs: pipelines/gpu_checks.sh)."""
     opts = dict(episodes=2, max_episode_steps=5)
     full = evaluate_checkpoint(run / "checkpoints" / "last", demos, EvalOptions(**opts), "cpu", None, False)
     ended = evaluate_checkpoint(run / "checkpoints" / "last", demos, EvalOptions(end_at_success=True, **opts), "cpu",
@@ -156,3 +157,15 @@ def test_train_seeds_are_the_train_demos_own_starts(run, demos):
     with pytest.raises(DprDataError, match="the train split has"):
         evaluate_checkpoint(run / "checkpoints" / "last", demos, EvalOptions(episodes=500, seeds="train"), "cpu",
                             None, False)
+
+
+def test_options_a_run_cannot_honour_are_refused(run, capsys):
+    """A dapg run's evaluation has neither option; GPU envs are seeded as a batch, so no demo's own scene."""
+    expert = __import__("pathlib").Path(__file__).resolve().parents[3] / "experts" / "PickCube-v1"
+    for flag in (["--end-at-success"], ["--seeds", "train"]):
+        assert main(["eval", "--policy", str(expert), "--episodes", "1", "--no-progress", *flag]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "are for bc policies" in err[0]
+    with pytest.raises(SystemExit) as e:
+        main(["eval", "--policy", str(run), "--seeds", "train", "--sim-backend", "physx_cuda"])
+    assert e.value.code == 2 and "physx_cpu" in capsys.readouterr().err
