@@ -105,9 +105,11 @@ def _overlaps(K: np.ndarray, size: tuple[int, int], poses: np.ndarray, depths: n
     return out
 
 
-def plan_pairs(root: ShardRoot, split: str, overlap: tuple[float, float] = (0.3, 0.7)) -> PairPlan:
-    """Candidate partners of every frame of the split (see the module doc), from the index and one json per scene."""
-    rows = [r for r in _index_rows(root, split) if r["split"] == split]
+def plan_pairs(root: ShardRoot, split: str, overlap: tuple[float, float] = (0.3, 0.7),
+               left_out: frozenset[str] = frozenset()) -> PairPlan:
+    """Candidate partners of every frame of the split (see the module doc), from the index and one json per scene;
+    the frames of the shards in `left_out` (damaged: see ShardRoot.damaged) are in no pair."""
+    rows = [r for r in _index_rows(root, split) if r["split"] == split and r["shard"] not in left_out]
     positions: dict[str, int] = {}
     frames, by_scene = [], {}
     for r in rows:
@@ -354,13 +356,18 @@ class PairLoader:
         if not 0 <= overlap[0] <= overlap[1] <= 1:
             raise ValueError(f"overlap must be a range within [0, 1], got {overlap}")
         self.root = ShardRoot(path)
-        check_kind(self.root.manifest(), "scannet", self.root)
+        manifest = self.root.manifest()
+        check_kind(manifest, "scannet", self.root)
+        bad = self.root.damaged(manifest.splits[split].shards) if split in manifest.splits else []
+        for _, why in bad:
+            log.warning("skipped %s", why)
         self.split, self.batch_size, self.resolution, self.seed = split, batch_size, resolution, seed
         self.num_workers, self.max_depth_error, self.scale, self.normalize = num_workers, max_depth_error, scale, normalize
         r, ws = dist_info()
         self.rank, self.world_size = (r if rank is None else rank), (ws if world_size is None else world_size)
         self.dataloader_kwargs = dataloader_kwargs
-        self.plan = plan_pairs(self.root, split, overlap)
+        self.left_out = [r.path for r, _ in bad]  # shards whose size is not the manifest's: no frame of theirs is paired
+        self.plan = plan_pairs(self.root, split, overlap, frozenset(self.left_out))
         self.epoch, self.batches_done = 0, 0
         self._errors = multiprocessing.Value("q", 0)
         if self.batches_per_epoch == 0:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 
+from ..errors import DprDataError
 from ..shards.decode import decode_member
 from .root import ShardRoot
 
@@ -31,6 +32,9 @@ def split_urls(path: str | os.PathLike, split: str) -> list[str]:
     manifest = root.manifest()
     if split not in manifest.splits:
         raise ValueError(f"{root}: no split {split!r} (it has {', '.join(manifest.splits) or 'none'})")
+    bad = root.damaged(manifest.splits[split].shards)  # Ray would read a cut shard's first samples as all it has
+    if bad:
+        raise DprDataError(bad[0][1])
     return [root.where(s.path) for s in manifest.splits[split].shards]
 
 

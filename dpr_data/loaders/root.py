@@ -62,6 +62,31 @@ class ShardRoot:
     def read_json(self, rel: str):
         return json.loads(self.read_text(rel))
 
+    def sizes(self, rels: list[str]) -> list[int | None]:
+        """Each file's size in bytes (None: missing), one stat per file (fsspec: one `sizes` call)."""
+        if self.fs is not None:
+            out: list[int | None] = []
+            for rel in rels:
+                try:
+                    out.append(int(self.fs.size(f"{self.base}/{rel}")))
+                except FileNotFoundError:
+                    out.append(None)
+            return out
+        return [os.stat(p).st_size if os.path.isfile(p) else None for p in (Path(self.base) / r for r in rels)]
+
+    def damaged(self, shards) -> list[tuple[object, str]]:
+        """The manifest's shard records whose file is missing or of another size than the manifest says (cut short,
+        grown or replaced), each with why, in one stat per shard: found before a loader plans an epoch, so their
+        samples are left out and counted rather than made up for by reading others twice."""
+        bad = []
+        for rec, size in zip(shards, self.sizes([r.path for r in shards])):
+            if size is None:
+                bad.append((rec, f"{self.where(rec.path)}: missing (the manifest lists it with {rec.num_samples} samples)"))
+            elif size != rec.num_bytes:
+                bad.append((rec, f"{self.where(rec.path)}: {size} bytes, the manifest says {rec.num_bytes} (cut short or "
+                                 f"replaced; its {rec.num_samples} samples are not read)"))
+        return bad
+
     def manifest(self) -> Manifest:
         try:
             text = self.read_text(MANIFEST_NAME)

@@ -32,8 +32,15 @@ def dist_info() -> tuple[int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
 
 
+class ShortShard(EOFError):
+    """A shard whose tar ends before the samples the manifest lists (cut at a member boundary, so the tar itself
+    reads as whole): what it lacks is lost, counted and named like the rest of a damaged shard, never made up for
+    silently by reading its first samples again."""
+
+
 def iter_span(root: ShardRoot, span: ShardSpan) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """Samples [start, stop) of a shard; members of skipped samples are passed over without reading them."""
+    """Samples [start, stop) of a shard; members of skipped samples are passed over without reading them. A shard
+    that ends before `stop` raises ShortShard after its last sample (the manifest lists `stop` or more)."""
     with root.open(span.path) as f, tarfile.open(fileobj=f, mode="r:") as tar:
         index, key, members = -1, None, {}
         for info in tar:
@@ -53,6 +60,9 @@ def iter_span(root: ShardRoot, span: ShardSpan) -> Iterator[tuple[str, dict[str,
                 members[ext] = tar.extractfile(info).read()
         if key is not None and span.start <= index < span.stop:
             yield key, members
+        if index + 1 < span.stop:
+            raise ShortShard(f"{root / span.path} ends after {index + 1} samples; the manifest lists at least "
+                             f"{span.stop} (the shard was cut short or replaced)")
 
 
 MAKE_UP_PASSES = 2  # extra passes over the rank's share a worker may read to make up for undecodable samples
@@ -183,7 +193,19 @@ class ShardLoader:
         if split not in self.manifest.splits or not self.manifest.splits[split].shards:
             raise ValueError(f"{self.root}: no shards for split {split!r} (has: {', '.join(self.manifest.splits)})")
         self.split = split
-        self.shards = [(s.path, s.num_samples) for s in self.manifest.splits[split].shards]
+        if on_error not in ("skip", "raise"):
+            raise ValueError(f"on_error must be 'skip' or 'raise', got {on_error!r}")
+        records = self.manifest.splits[split].shards
+        bad = self.root.damaged(records)
+        if bad and on_error == "raise":
+            raise DecodeError(bad[0][1])
+        for _, why in bad:
+            log.warning("skipped %s", why)
+        left_out = {id(r) for r, _ in bad}
+        self.shards = [(s.path, s.num_samples) for s in records if id(s) not in left_out]
+        self.left_out = [r.path for r, _ in bad]  # shards whose size is not the manifest's: not in any epoch's plan
+        if not self.shards:
+            raise DecodeError(f"{self.root}: every shard of split {split!r} is missing or damaged ({bad[0][1]})")
         r, ws = dist_info()
         self.rank, self.world_size = (r if rank is None else rank), (ws if world_size is None else world_size)
         self.transform, self.collate = transform, collate
@@ -195,9 +217,7 @@ class ShardLoader:
             raise ValueError(f"batch size must be >= 1, got {batch_size}")
         if mode not in ("drop", "pad"):
             raise ValueError(f"mode must be 'drop' or 'pad', got {mode!r}")
-        if on_error not in ("skip", "raise"):
-            raise ValueError(f"on_error must be 'skip' or 'raise', got {on_error!r}")
-        self._errors = multiprocessing.Value("q", 0)
+        self._errors = multiprocessing.Value("q", sum(r.num_samples for r, _ in bad))
         if self.batches_per_epoch == 0:
             raise ValueError(f"{self.root}: split {split} has too few samples for batch size {batch_size} "
                              f"on {self.world_size} rank(s) x {max(1, num_workers)} worker(s)")
@@ -211,7 +231,7 @@ class ShardLoader:
     @property
     def errors(self) -> int:
         """Samples skipped as undecodable so far, over all epochs and DataLoader workers of this loader (a
-        damaged shard counts the samples it lost)."""
+        damaged shard counts the samples it lost; a shard left out of the plan for its size, all of its samples)."""
         return int(self._errors.value)
 
     def _dataset(self, skip: list[int], offset: int = 0) -> _Stream:

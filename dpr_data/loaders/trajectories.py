@@ -79,6 +79,9 @@ def demo_trajectories(path: str | os.PathLike, split: str = "train") -> DemoTraj
     steps: dict[int, dict[int, np.ndarray]] = {}
     executed: dict[int, dict[int, np.ndarray]] = {}
     meta: dict[int, tuple[int | None, bool]] = {}
+    bad = root.damaged(manifest.splits[split].shards)
+    if bad:
+        raise DprDataError(bad[0][1])
     for shard in manifest.splits[split].shards:
         try:
             for key, members in iter_span(root, ShardSpan(shard.path, 0, shard.num_samples)):
@@ -91,7 +94,7 @@ def demo_trajectories(path: str | os.PathLike, split: str = "train") -> DemoTraj
                                                                np.float32).reshape(-1)
                 seed = info.get("seed")
                 meta[t] = (None if seed is None else int(seed), bool(meta.get(t, (None, False))[1] or info.get("success")))
-        except (KeyError, DecodeError, ValueError, OSError) as e:
+        except (KeyError, DecodeError, ValueError, OSError, EOFError) as e:
             raise DprDataError(f"{root / shard.path}: unreadable demo sample ({type(e).__name__}: {e})") from None
     trajs = []
     for t in sorted(steps):
