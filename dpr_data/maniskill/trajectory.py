@@ -22,10 +22,17 @@ from .observations import flatten, group_slices
 PNG_COMPRESSION = 1
 
 
+def check_finite(values: np.ndarray, what: str, where: str) -> None:
+    """One SourceError line naming `what` and the first step (row) holding a NaN or infinity."""
+    ok = np.isfinite(values)
+    if not ok.all():
+        step, *col = np.argwhere(~ok)[0]
+        raise SourceError(f"{where}: {what} at step {int(step)} is not finite "
+                          f"({values[(step, *col)]!r}{f' in component {int(col[0])}' if col else ''})")
+
+
 def check_finite_actions(actions: np.ndarray, where: str) -> None:
-    if not np.isfinite(actions).all():
-        bad = int(np.argwhere(~np.isfinite(actions))[0, 0])
-        raise SourceError(f"{where}: action at step {bad} is not finite")
+    check_finite(actions, "action", where)
 
 
 @dataclass
@@ -56,11 +63,15 @@ class Trajectory:
         for name, a in arrays.items():
             if len(a) != T:
                 raise SourceError(f"{where}: {name} has {len(a)} steps, actions have {T}")
+        # every float array written (proprio, goal, actions): a NaN would pass into stats.json and train to NaN
         check_finite_actions(self.actions, where)
+        check_finite(self.goal, "goal", where)
+        for k, v in self.proprio.items():
+            check_finite(v, f"proprio {k}", where)
         if self.executed_actions is not None:
             if self.executed_actions.shape != self.actions.shape:
                 raise SourceError(f"{where}: executed actions are {self.executed_actions.shape}, actions {self.actions.shape}")
-            check_finite_actions(self.executed_actions, where)
+            check_finite(self.executed_actions, "executed action", where)
 
     @property
     def length(self) -> int:

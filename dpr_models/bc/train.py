@@ -36,6 +36,7 @@ from ..checkpoint import (
     write_json_atomic,
 )
 from ..devices import bf16_autocast, resolve_device, to_device
+from ..errors import check_finite_loss
 from ..optim.schedules import cosine_lr
 from ..policy.policy import BCPolicy, build_policy
 from .config import RESUMABLE, BCConfig
@@ -144,12 +145,14 @@ def train(cfg: BCConfig) -> dict:
                 g["lr"] = lr * g.get("lr_mult", 1.0)
             with autocast:
                 loss = bc_loss(policy, b)
+            value = float(loss.detach())
+            check_finite_loss(value, f"{out}: epoch {epoch}, step {step}", ckpts / "last")  # before the update
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
             step += 1
             seen += len(batch["key"])
-            loss_sum += float(loss.detach()) * len(batch["key"])
+            loss_sum += value * len(batch["key"])
             bar.update()
             bar.set_postfix(epoch=epoch, loss=f"{loss_sum / seen:.4f}")
         row = {"epoch": epoch, "step": step, "train_loss": loss_sum / max(1, seen), "lr": lr,

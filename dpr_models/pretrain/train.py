@@ -22,6 +22,7 @@ from dpr_data.loaders import FinishViews, pair_loader, pretrain_loader
 
 from ..checkpoint import load_checkpoint, prune_checkpoints, save_checkpoint
 from ..devices import bf16_autocast, resolve_device
+from ..errors import check_finite_loss
 from ..global_bn import convert_to_global_bn
 from ..optim.lars import LARS
 from ..optim.schedules import cosine_lr, momentum
@@ -116,6 +117,7 @@ def train(cfg: PretrainConfig) -> dict:
                 row.update(trust_ratio_mean=sum(ratios) / len(ratios), trust_ratio_min=min(ratios),
                            trust_ratio_max=max(ratios))
             t = now
+            check_finite_loss(row["loss"], f"{out}: step {step}", ckpts / "last")  # before this step is saved
             if rank == 0:
                 writer.writerow({k: row.get(k, "") for k in METRICS})
                 for k, v in row.items():

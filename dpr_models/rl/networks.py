@@ -8,9 +8,7 @@ import math
 import torch
 from torch import nn
 
-
-class NonFinite(ValueError):
-    """A loss, weight, action or observation is NaN or infinite: training stops (the CLI names the iteration)."""
+from ..errors import NonFinite  # noqa: F401  (raised by the RL trainers, named here for them)
 
 
 def mlp(i: int, o: int, hidden: int, act: type[nn.Module] = nn.Tanh, layer_norm: bool = False,

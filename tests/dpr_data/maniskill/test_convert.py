@@ -104,6 +104,13 @@ def test_missing_keys_mismatched_lengths_and_nan_actions(tmp_path):
         ("short", lambda f: (f.__delitem__("traj_0/success"), f.create_dataset("traj_0/success", data=np.zeros(3, bool))),
          "traj_0: success has 3 steps, actions have 74"),
         ("nan", lambda f: f["traj_2/actions"].__setitem__((5, 0), np.nan), "traj_2: action at step 5 is not finite"),
+        # every float array written is checked, not only the actions (a NaN observation made stats.json NaN)
+        ("nanqpos", lambda f: f["traj_1/obs/agent/qpos"].__setitem__((4, 2), np.nan),
+         r"traj_1: proprio joint_pos at step 4 is not finite \(nan in component 2\)"),
+        ("infqvel", lambda f: f["traj_0/obs/agent/qvel"].__setitem__((0, 0), np.inf),
+         r"traj_0: proprio joint_vel at step 0 is not finite \(inf"),
+        ("nangoal", lambda f: f["traj_2/obs/extra/goal_pos"].__setitem__((7, 1), np.nan),
+         "traj_2: goal at step 7 is not finite"),
     ]:
         d = tmp_path / name
         d.mkdir()

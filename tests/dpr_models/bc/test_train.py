@@ -169,3 +169,34 @@ def test_options_a_run_cannot_honour_are_refused(run, capsys):
     with pytest.raises(SystemExit) as e:
         main(["eval", "--policy", str(run), "--seeds", "train", "--sim-backend", "physx_cuda"])
     assert e.value.code == 2 and "physx_cpu" in capsys.readouterr().err
+
+
+def test_a_loss_gone_non_finite_stops_the_run_in_one_line(demos, tmp_path, capsys):
+    """A NaN that no build check saw (written into a shard afterwards, the file's size unchanged): training stops
+    at the first non-finite loss, before the update, with one line and a non-zero exit."""
+    import io
+
+    import numpy as np
+
+    from dpr_data.shards.writer import TarFileWriter, iter_tar_samples
+
+    bad = tmp_path / "demos"
+    shutil.copytree(demos, bad)
+    manifest = json.loads((bad / "manifest.json").read_text())
+    rec = manifest["splits"]["train"]["shards"][0]
+    samples = list(iter_tar_samples(bad / rec["path"]))
+    w = TarFileWriter(bad / rec["path"])
+    for i, (k, m) in enumerate(samples):
+        if i == len(samples) // 2:
+            buf = io.BytesIO()
+            proprio = np.load(io.BytesIO(m["proprio.npy"]))
+            np.save(buf, np.full_like(proprio, np.nan), allow_pickle=False)
+            m = {**m, "proprio.npy": buf.getvalue()}
+        w.add(k, m)
+    w.close()
+    rec["num_bytes"] = (bad / rec["path"]).stat().st_size
+    (bad / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["bc", "--demos", str(bad), "--out", str(tmp_path / "r"), *FAST, "--eval-every", "0"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "epoch 0, step" in err[0] and "the train loss became nan" in err[0], err
+    assert "no checkpoint was saved" in err[0] and not (tmp_path / "r" / "checkpoints" / "last").exists()
