@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
 from ..errors import PublishError
-from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, read_manifest
+from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, inside, read_manifest
 from ..shards.verify import sha256_file
 from .card import CARD_NAME, tool_version
 from .check import IMAGE_REF, check_card
@@ -52,6 +52,9 @@ def files_to_publish(out: Path) -> list[_File]:
     files = [_File(s.path, s.sha256, "manifest") for rec in m.splits.values() for s in rec.shards]
     card = out / CARD_NAME
     images = [ref for ref in IMAGE_REF.findall(card.read_text(encoding="utf-8")) if "://" not in ref]
+    for ref in images:  # the card's images are published beside it: only files of the build itself
+        if not inside(ref):
+            raise PublishError(f"{card}: links the image {ref!r}, which is not a path inside {out}; nothing published")
     for rel in (INDEX_NAME, STATS_NAME, MANIFEST_NAME, *images, CARD_NAME):
         if (out / rel).is_file():
             files.append(_File(rel, sha256_file(out / rel), "source"))

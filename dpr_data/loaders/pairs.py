@@ -36,6 +36,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from ..errors import DprDataError
 from ..geometry import correspondences
 from ..shards.decode import DecodeError, decode_member
+from ..shards.manifest import SplitRecord
 from .cells import ENCODER_STRIDE, feature_cells
 from .plan import ShardSpan
 from .pretrain import VIEW1, VIEW2, augment_view
@@ -109,7 +110,13 @@ def plan_pairs(root: ShardRoot, split: str, overlap: tuple[float, float] = (0.3,
                left_out: frozenset[str] = frozenset()) -> PairPlan:
     """Candidate partners of every frame of the split (see the module doc), from the index and one json per scene;
     the frames of the shards in `left_out` (damaged: see ShardRoot.damaged) are in no pair."""
-    rows = [r for r in _index_rows(root, split) if r["split"] == split and r["shard"] not in left_out]
+    listed = {s.path for s in root.manifest().splits.get(split, SplitRecord()).shards}
+    rows = [r for r in _index_rows(root, split) if r["split"] == split]
+    for r in rows:  # the index may only point at the split's own shards (never outside the build)
+        if r["shard"] not in listed:
+            raise DprDataError(f"{root / 'index.parquet'}: frame {r['key']} names shard {r['shard']!r}, which is not "
+                               f"one of split {split!r}'s shards in the manifest (rebuild the index: dpr-data build-scannet)")
+    rows = [r for r in rows if r["shard"] not in left_out]
     positions: dict[str, int] = {}
     frames, by_scene = [], {}
     for r in rows:

@@ -16,7 +16,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .. import __version__
 from ..errors import ShardError
@@ -31,11 +31,26 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+def inside(rel: str) -> bool:
+    """Whether `rel` (a path read from a manifest, index or ledger) names a file inside its build: relative, POSIX,
+    no `..`, `.` or empty part, no drive, scheme or backslash. Anything else is refused where it is read, so no
+    command reads, writes or removes outside the build a manifest describes."""
+    return (isinstance(rel, str) and bool(rel) and not rel.startswith("/") and "\\" not in rel and ":" not in rel
+            and "\0" not in rel and all(part not in ("", ".", "..") for part in rel.split("/")))
+
+
 class ShardRecord(_Model):
     path: str
     num_samples: int = Field(ge=0)
     num_bytes: int = Field(ge=0)
     sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+
+    @field_validator("path")
+    @classmethod
+    def _inside_the_build(cls, v: str) -> str:
+        if not inside(v):
+            raise ValueError(f"{v!r} is not a path inside the build (relative, without '..')")
+        return v
 
 
 class SplitRecord(_Model):

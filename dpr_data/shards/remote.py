@@ -29,7 +29,7 @@ from pathlib import Path
 
 from ..errors import OutputError, ShardError
 from ..storage import as_path, location, storage_errors
-from .manifest import MANIFEST_NAME, Manifest, parse_manifest, read_manifest, write_json_atomic
+from .manifest import MANIFEST_NAME, Manifest, inside, parse_manifest, read_manifest, write_json_atomic
 from .verify import sha256_file
 
 PROBE = ".dpr-write-probe"
@@ -104,10 +104,15 @@ class RemoteOutput:
         done: the last publish ended with its manifest, replace: id of the store's manifest --overwrite allowed}"""
         try:
             d = json.loads(self.ledger_path.read_text())
-            return {"files": dict(d["files"]), "sent": dict(d["sent"]), "stale": list(d["stale"]),
-                    "done": bool(d["done"]), "replace": d.get("replace")}
+            out = {"files": dict(d["files"]), "sent": dict(d["sent"]), "stale": list(d["stale"]),
+                   "done": bool(d["done"]), "replace": d.get("replace")}
         except (OSError, ValueError, KeyError, TypeError):
             return {"files": {}, "sent": {}, "stale": [], "done": True, "replace": None}
+        bad = [f for f in [*out["files"], *out["stale"]] if not inside(f)]
+        if bad:  # a publish removes the ledger's stale files: none may lie outside the store's folder
+            raise OutputError(f"{self.ledger_path}: names {bad[0]!r}, not a path inside {self.url}; delete the ledger "
+                              "to publish afresh")
+        return out
 
     def _record(self, ledger: dict) -> None:
         self.ledger_path.parent.mkdir(parents=True, exist_ok=True)
