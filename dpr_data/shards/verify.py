@@ -8,6 +8,7 @@ import tarfile
 from collections import Counter
 from dataclasses import dataclass, field
 
+import numpy as np
 from tqdm import tqdm
 
 from ..errors import ShardError
@@ -37,9 +38,9 @@ class VerifyReport:
         return not self.problems
 
 
-def _check_sample(key: str, members: dict[str, bytes]) -> list[str]:
+def _check_sample(key: str, members: dict[str, bytes], decoded: dict | None = None) -> list[str]:
     problems = []
-    decoded = {}
+    decoded = {} if decoded is None else decoded
     for ext, data in members.items():
         try:
             decoded[ext] = decode_member(ext, data)
@@ -63,15 +64,20 @@ def verify(out: str | os.PathLike, progress: bool = False) -> VerifyReport:
     if not manifest.complete:
         report.problems.append(f"{out}: the build is not complete (rerun it to finish)")
     index_keys = None
+    frame_rows: dict[tuple[str, str], dict] = {}  # ScanNet: (shard, key) -> its index row
+    traj_rows: dict[int, dict] = {}  # demos: trajectory -> its index row
+    seen_trajs: dict[int, dict] = {}  # demos: what the shards' json say of each trajectory
     try:
         index = read_index(out)
         if "key" in index.column_names:  # one row per sample (ScanNet)
             index_keys = Counter(zip(index["shard"].to_pylist(), index["key"].to_pylist()))
             counts = Counter(index["split"].to_pylist())
+            frame_rows = {(r["shard"], r["key"]): r for r in index.to_pylist()}
         else:  # one row per trajectory (demos): its length in steps
             counts = Counter()
             for split, n in zip(index["split"].to_pylist(), index["length"].to_pylist()):
                 counts[split] += n
+            traj_rows = {int(r["trajectory"]): r for r in index.to_pylist() if "trajectory" in r}
         for split, rec in manifest.splits.items():
             if counts.get(split, 0) != rec.num_samples:
                 report.problems.append(f"{out}/index.parquet: {counts.get(split, 0)} samples for split {split}, "
@@ -91,9 +97,15 @@ def verify(out: str | os.PathLike, progress: bool = False) -> VerifyReport:
         try:
             for key, members in iter_tar_samples(path):
                 n += 1
-                report.problems.extend(f"{path}: {p}" for p in _check_sample(key, members))
+                decoded: dict = {}
+                report.problems.extend(f"{path}: {p}" for p in _check_sample(key, members, decoded))
                 if index_keys is not None and index_keys[(shard.path, key)] != 1:
                     report.problems.append(f"{path}: {key}: not in index.parquet for this shard")
+                elif (shard.path, key) in frame_rows:
+                    report.problems.extend(f"{path}: {key}: {p}"
+                                           for p in _frame_row_problems(frame_rows[(shard.path, key)], split, decoded))
+                elif traj_rows and isinstance(decoded.get("json"), dict):
+                    _note_step(seen_trajs, decoded["json"], split, shard.path)
         except (tarfile.TarError, ValueError, OSError) as e:
             report.problems.append(f"{path}: not a readable tar after {n} samples: {e}")
         report.samples += n
@@ -101,4 +113,71 @@ def verify(out: str | os.PathLike, progress: bool = False) -> VerifyReport:
             report.problems.append(f"{path}: {n} samples, manifest says {shard.num_samples}")
         if sum(s.num_samples for s in manifest.splits[split].shards) != manifest.splits[split].num_samples:
             report.problems.append(f"{out}/manifest.json: split {split} counts do not add up")
+    report.problems.extend(f"{out}/index.parquet: {p}" for p in _trajectory_row_problems(traj_rows, seen_trajs))
     return report
+
+
+def _differ(a, b) -> bool:
+    """Whether two index values differ, floats compared as the index stores them (float32; NaN equal to NaN)."""
+    if isinstance(a, float) or isinstance(b, float):
+        if a is None or b is None:
+            return (a is None) != (b is None)
+        return not np.allclose(np.float32(a), np.float32(b), rtol=1e-6, atol=0, equal_nan=True)
+    return a != b
+
+
+def _frame_row_problems(row: dict, split: str, decoded: dict) -> list[str]:
+    """A ScanNet index row against its sample: split, scene, frame, timestamps and pose from the json, the depth
+    statistics recomputed from the depth PNG."""
+    meta = decoded.get("json")
+    if not isinstance(meta, dict):
+        return []
+    want = {"split": split, "scene": meta.get("scene_id"), "frame": meta.get("frame_index"),
+            "timestamp_color": meta.get("timestamp_color"), "timestamp_depth": meta.get("timestamp_depth")}
+    depth = decoded.get("depth.png")
+    if isinstance(depth, np.ndarray):
+        unit = float(meta.get("depth_unit", 0.001))
+        valid = depth[depth > 0]
+        want["depth_valid_fraction"] = valid.size / depth.size if depth.size else 0.0
+        for name, f in (("depth_min_m", np.min), ("depth_max_m", np.max), ("depth_mean_m", np.mean)):
+            want[name] = float(f(valid)) * unit if valid.size else float("nan")
+    problems = [f"index.parquet's {k} is {row.get(k)!r}, the sample says {v!r}" for k, v in want.items()
+                if k in row and _differ(row[k], v)]
+    pose = meta.get("camera_to_world")
+    if pose is not None and row.get("camera_to_world") is not None and not np.array_equal(
+            np.asarray(pose, np.float32).reshape(-1), np.asarray(row["camera_to_world"], np.float32)):
+        problems.append("index.parquet's camera_to_world differs from the sample's json")
+    return problems
+
+
+def _note_step(seen: dict[int, dict], meta: dict, split: str, shard: str) -> None:
+    t = meta.get("trajectory")
+    if not isinstance(t, int):
+        return
+    d = seen.setdefault(t, {"steps": 0, "seeds": set(), "splits": set(), "shards": set(), "last": (-1, None)})
+    d["steps"] += 1
+    d["seeds"].add(meta.get("seed"))
+    d["splits"].add(split)
+    d["shards"].add(shard)
+    step = meta.get("step", -1)
+    if isinstance(step, int) and step > d["last"][0]:
+        d["last"] = (step, meta.get("success"))
+
+
+def _trajectory_row_problems(rows: dict[int, dict], seen: dict[int, dict]) -> list[str]:
+    """A demos index row per trajectory against its steps' json: split, seed, length, shards, success at the end."""
+    problems = []
+    for t, row in sorted(rows.items()):
+        d = seen.get(t)
+        if d is None:
+            problems.append(f"trajectory {t}: in no shard")
+            continue
+        got = {"split": ", ".join(sorted(d["splits"])), "seed": next(iter(d["seeds"])) if len(d["seeds"]) == 1 else
+               sorted(d["seeds"], key=str), "length": d["steps"], "success": d["last"][1]}
+        if "shards" in row:
+            got["shards"] = sorted(d["shards"])
+        for k, v in got.items():
+            if k in row and row[k] != v:
+                problems.append(f"trajectory {t}: the index's {k} is {row[k]!r}, its steps say {v!r}")
+    problems.extend(f"trajectory {t}: in the shards, not in the index" for t in sorted(set(seen) - set(rows)))
+    return problems

@@ -41,3 +41,43 @@ def test_a_damaged_png_is_named_and_libpng_prints_nothing(ms2_demos, member, dam
     assert "libpng" not in err and "libpng" not in out_, err
     named = [line for line in err.splitlines() if key in line]
     assert named and says in named[0] and member in named[0], err
+
+
+def _rewrite_index(out, edit) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(out / "index.parquet")
+    rows = table.to_pylist()
+    edit(rows)
+    pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), out / "index.parquet")
+
+
+def _swap(rows, i, j, *fields):
+    for f in fields:
+        rows[i][f], rows[j][f] = rows[j][f], rows[i][f]
+
+
+@pytest.mark.parametrize("fields,says", [
+    (("scene", "frame"), "index.parquet's frame is"),
+    (("camera_to_world",), "camera_to_world differs from the sample's json"),
+    (("depth_mean_m", "depth_valid_fraction"), "index.parquet's depth_valid_fraction is"),
+    (("timestamp_color",), "index.parquet's timestamp_color is"),
+])
+def test_index_rows_that_disagree_with_their_samples_are_named(shards_skip2, tmp_path, capsys, fields, says):
+    """The frame-pair loader plans from the index alone: rows swapped between frames must not verify."""
+    out = shutil.copytree(shards_skip2, tmp_path / "s")
+    _rewrite_index(out, lambda rows: _swap(rows, 0, 5, *fields))
+    assert main(["verify", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert says in err and err.count("dpr-data: error:") >= 2, err  # both rows of the swap are named
+
+
+def test_demo_index_rows_that_disagree_with_their_steps_are_named(ms3_demos, tmp_path, capsys):
+    out = shutil.copytree(ms3_demos, tmp_path / "d")
+    assert main(["verify", str(out)]) == 0
+    capsys.readouterr()
+    _rewrite_index(out, lambda rows: (_swap(rows, 0, 1, "seed"), rows[2].update(length=rows[2]["length"] + 1)))
+    assert main(["verify", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "the index's seed is" in err and "the index's length is" in err, err
