@@ -28,7 +28,7 @@ from ..errors import DprDataError as DataError  # what a bad path or manifest ra
 _WHERE = {
     "bc_loader": ".bc", "check_has_images": ".bc", "DecodeError": "..shards.decode", "decode_member": "..shards.decode", "FinishViews": ".device",
     "OnlineObservations": ".online", "check_action_size": ".online", "check_task": ".online",
-    "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardRoot": ".root", "FeatureTable": ".features", "ShardLoader": ".stream",
+    "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardRoot": ".root", "fingerprint": ".root", "rebuilt": ".root", "FeatureTable": ".features", "ShardLoader": ".stream",
     "ray_dataset": ".ray_data", "decode_sample": ".ray_data",
     "worker_pool": "..engines.local", "process_context": "..engines.local", "adopt_environment": "..engines.local",
     "startup_errors": "..engines.local", "SIMULATOR": "..engines.local",

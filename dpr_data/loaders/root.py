@@ -99,3 +99,24 @@ class ShardRoot:
 
     def __truediv__(self, rel: str) -> str:  # root / "train/x.tar" in messages
         return self.where(rel)
+
+
+def fingerprint(manifest: Manifest) -> str:
+    """The identity of a build's data: SHA-256 over its kind and every shard's (split, path, samples, sha256). A run
+    records it and a resume over data rebuilt under it is refused (the schedule and the samples seen would change)."""
+    import hashlib
+
+    shards = sorted((split, s.path, s.num_samples, s.sha256) for split, rec in manifest.splits.items() for s in rec.shards)
+    return hashlib.sha256(json.dumps([manifest.kind, shards]).encode()).hexdigest()
+
+
+def rebuilt(before: Manifest, now: Manifest) -> str | None:
+    """None when `now` holds the same data as `before`, else what changed, for a message."""
+    if fingerprint(before) == fingerprint(now):
+        return None
+    a = {(sp, s.path): s.sha256 for sp, r in before.splits.items() for s in r.shards}
+    b = {(sp, s.path): s.sha256 for sp, r in now.splits.items() for s in r.shards}
+    changed = sum(a[k] != b[k] for k in a.keys() & b.keys())
+    return (f"{changed} of its shards changed, {len(a.keys() - b.keys())} removed, {len(b.keys() - a.keys())} added "
+            f"since the run began")
+

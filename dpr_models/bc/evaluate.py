@@ -31,7 +31,15 @@ import torch
 from safetensors.torch import load_file
 from tqdm import tqdm
 
-from dpr_data.loaders import SIMULATOR, DataError, OnlineObservations, check_action_size, startup_errors, worker_pool
+from dpr_data.loaders import (
+    SIMULATOR,
+    DataError,
+    OnlineObservations,
+    ShardRoot,
+    check_action_size,
+    startup_errors,
+    worker_pool,
+)
 
 from ..checkpoint import resolve_run_checkpoint
 from ..devices import resolve_device, to_device
@@ -146,10 +154,29 @@ def _worker_run(seeds: list[int], record: list[int], end_at_success: bool) -> tu
                         end_at_success=end_at_success)
 
 
+ACTS_ON = ("task", "control_mode", "robot", "proprio_groups", "cameras", "image_size")  # what a policy was built for
+
+
+def check_acts_on(checkpoint: Path, cfg: dict, demos: str | os.PathLike) -> None:
+    """One line unless `demos` describe the env and observations the policy was trained on (its own demos' manifest,
+    kept in the run): another task, control mode, robot, proprio groups, cameras or image size would run and score
+    a meaningless 0%."""
+    from .expert import dataset_of
+
+    own = dataset_of(Path(checkpoint), cfg)
+    if Path(own).resolve() == Path(demos).resolve():
+        return
+    a, b = (ShardRoot(p).manifest().model_extra or {} for p in (own, demos))
+    diffs = [f"{k} {b.get(k)!r}, the policy's {a.get(k)!r}" for k in ACTS_ON if a.get(k) != b.get(k)]
+    if diffs:
+        raise DataError(f"{demos}: not demos this policy can act on ({'; '.join(diffs)}; its own: {own})")
+
+
 def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike, opts: EvalOptions,
                         device: str = "auto", video_dir: Path | None = None, progress: bool = True) -> dict:
     """Evaluate one checkpoint; returns the results (see the module doc), videos written to video_dir."""
     policy, cfg = load_policy(checkpoint, "cpu")
+    check_acts_on(Path(checkpoint), cfg, demos)
     depth = cfg["spec"]["in_channels"] == 4
     obs = OnlineObservations(demos, depth=depth)
     if opts.seeds == "train":

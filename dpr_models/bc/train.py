@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from dpr_data.loaders import bc_loader
+from dpr_data.loaders import ShardRoot, bc_loader, rebuilt
 
 from ..checkpoint import (
     keep_dataset_metadata,
@@ -94,6 +94,11 @@ def train(cfg: BCConfig) -> dict:
         changed = resume_mismatch(saved, config, RESUMABLE, paths=("demos",))
         if changed:
             raise ValueError(f"{out}: --resume with other options than the run's: {'; '.join(changed)}")
+        if (out / "dataset" / "manifest.json").exists():  # the demos' manifest as the run began
+            why = rebuilt(ShardRoot(out / "dataset").manifest(), ShardRoot(cfg.demos).manifest())
+            if why:
+                raise ValueError(f"{out}: --resume over other data: {cfg.demos}: {why}; start a new --out (or "
+                                 "restore the demos the run began on)")
         state = load_checkpoint(ckpts / "last", policy, optimizer)
         start, step, best = state["epoch"] + 1, state["step"], state.get("best")
     elif (ckpts / "last").exists():

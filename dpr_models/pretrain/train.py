@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from dpr_data.loaders import FinishViews, pair_loader, pretrain_loader
+from dpr_data.loaders import FinishViews, ShardRoot, fingerprint, pair_loader, pretrain_loader
 
 from ..checkpoint import load_checkpoint, prune_checkpoints, save_checkpoint
 from ..devices import bf16_autocast, resolve_device
@@ -67,6 +67,7 @@ def train(cfg: PretrainConfig) -> dict:
     finish = FinishViews()  # the device half of the chosen augment mode
     total = cfg.epochs * len(loader)
     step = 0
+    data = fingerprint(ShardRoot(cfg.data).manifest())
     if cfg.resume:
         if not (ckpts / "last").exists():
             raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
@@ -75,6 +76,10 @@ def train(cfg: PretrainConfig) -> dict:
         if changed:
             raise ValueError(f"{out}: --resume with other options than the run's: {'; '.join(changed)}")
         state = load_checkpoint(ckpts / "last", model, optimizer)
+        if state.get("data", data) != data:  # runs from before the fingerprint resume as they did
+            raise ValueError(f"{out}: --resume over other data: {cfg.data} holds another build than the one this run "
+                             f"began on (its shards' fingerprint {data[:12]}, the run's {state['data'][:12]}); start a "
+                             "new --out (or restore the data)")
         step = state["step"]
         loader.load_state_dict(state["loader"])
     elif (ckpts / "last").exists():
@@ -128,7 +133,7 @@ def train(cfg: PretrainConfig) -> dict:
                 if step % cfg.checkpoint_every == 0 or step == last_stop:
                     metrics_file.flush()
                     save_checkpoint(ckpts / f"{step:08d}", model, model.encoder, optimizer, cfg.to_json(),
-                                    {"step": step, "loader": loader.state_dict()})
+                                    {"step": step, "loader": loader.state_dict(), "data": data})
                     prune_checkpoints(ckpts, cfg.keep_checkpoints or None)  # 0: keep all
             if step == last_stop:
                 break

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -94,13 +95,51 @@ def test_eval_refuses_a_policy_whose_action_size_is_not_the_envs(run, demos, mod
     m = json.loads((other / "manifest.json").read_text())
     m["control_mode"] = mode
     (other / "manifest.json").write_text(json.dumps(m))
-    with pytest.raises(DprDataError, match=f"the policy outputs 7-D actions, but the env takes {width}-D actions"):
+    says = f"not demos this policy can act on (control_mode '{mode}', the policy's 'pd_ee_delta_pose'"
+    with pytest.raises(DprDataError, match=re.escape(says)):
         evaluate_checkpoint(run / "checkpoints" / "last", other, EvalOptions(episodes=1, max_episode_steps=2), "cpu",
                             None, False)
     assert main(["eval", "--policy", str(run), "--demos", str(other), "--episodes", "1", "--no-progress",
                  "--out", str(tmp_path / "e.json")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and f"{width}-D actions" in err[0] and not (tmp_path / "e.json").exists()
+    assert len(err) == 1 and says in err[0] and not (tmp_path / "e.json").exists()
+    # the action width is checked against the env itself too, where a manifest cannot tell (a width it misstates)
+    from dpr_models.bc.evaluate import load_policy, run_episodes
+
+    policy, _ = load_policy(run / "checkpoints" / "last")
+    obs = OnlineObservations(other)
+    env = obs.make_env(2)
+    try:
+        with pytest.raises(DprDataError, match=f"the policy outputs 7-D actions, but the env takes {width}-D actions"):
+            run_episodes(policy, obs, env, [0], "cpu")
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("field,value", [("task", "PushCube-v1"), ("cameras", ["hand_camera"]),
+                                         ("proprio_groups", [{"name": "joint_pos", "start": 0, "stop": 9}])])
+def test_eval_refuses_demos_of_another_task_or_observation_layout(run, demos, tmp_path, field, value):
+    other = tmp_path / "demos"
+    shutil.copytree(demos, other)
+    m = json.loads((other / "manifest.json").read_text())
+    m[field] = value
+    (other / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DprDataError, match=re.escape(f"not demos this policy can act on ({field} ")):
+        evaluate_checkpoint(run / "checkpoints" / "last", other, EvalOptions(episodes=1, max_episode_steps=2), "cpu",
+                            None, False)
+
+
+def test_resume_over_demos_rebuilt_under_the_run_is_refused(demos, tmp_path, capsys):
+    shutil.copytree(demos, tmp_path / "demos")
+    args = ["bc", "--demos", str(tmp_path / "demos"), "--out", str(tmp_path / "r"), *FAST, "--eval-every", "0"]
+    assert main([*args, "--epochs", "1"]) == 0
+    m = json.loads((tmp_path / "demos" / "manifest.json").read_text())
+    m["splits"]["train"]["shards"][0]["sha256"] = "0" * 64  # as a rebuild with other content would record
+    (tmp_path / "demos" / "manifest.json").write_text(json.dumps(m))
+    capsys.readouterr()
+    assert main([*args, "--epochs", "1", "--resume"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--resume over other data" in err[0] and "1 of its shards changed" in err[0], err
 
 
 def test_resume_from_another_working_directory_and_refusing_other_demos(run, demos, tmp_path, monkeypatch, capsys):

@@ -178,3 +178,23 @@ def test_pri3d_without_frame_pairs_is_one_line(shards, tmp_path, capsys):
         main([*args, "--augment", "device"])
     assert e.value.code == 2 and "--augment loader" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_resume_over_data_rebuilt_under_the_run_is_refused(shards, tmp_path):
+    """The data's fingerprint (every shard's hash) is in each checkpoint: a rebuilt --data would change the
+    schedule and the samples already seen, so the resume is refused by name; the same data resumes."""
+    import json
+    import shutil
+
+    data = shutil.copytree(shards, tmp_path / "data")
+    run = tmp_path / "r"
+    train(cfg(data, run, max_steps=2))
+    m = json.loads((data / "manifest.json").read_text())
+    saved = json.dumps(m)
+    m["splits"]["train"]["shards"][0]["sha256"] = "f" * 64  # as a rebuild with other content would record
+    (data / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ValueError, match=r"--resume over other data: .* holds another build"):
+        train(cfg(data, run, max_steps=3, resume=True))
+    (data / "manifest.json").write_text(saved)
+    train(cfg(data, run, max_steps=3, resume=True))
+    assert [int(r["step"]) for r in metrics(run)] == [1, 2, 3]
