@@ -153,7 +153,10 @@ def run(cmd) -> int:
         return 0 if report.ok else 1
     if isinstance(cmd, Inspect):
         from .shards.inspect import summarize
+        from .shards.preview import check_preview_path
 
+        if cmd.preview is not None:
+            check_preview_path(cmd.preview)  # before the summary: a bad --preview is the only line printed
         print(summarize(cmd.out))
         if cmd.preview is not None:
             from .shards.preview import write_preview

@@ -57,6 +57,33 @@ def run_folder(checkpoint: Path) -> Path:
     return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint
 
 
+RUN_KINDS = {"pretrain": "a dpr-train pretrain run", "bc": "a dpr-train bc run", "rl": "a dpr-train dapg run"}
+
+
+def run_kind(out: Path) -> str | None:
+    """What made the run folder `out`, from its config.json (None: no run there, or one this tool did not write)."""
+    try:
+        cfg = json.loads((Path(out) / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(cfg, dict):
+        return None
+    if cfg.get("kind") == "dpr-rl-expert":
+        return "rl"
+    if "spec" in cfg and "policy" in cfg:
+        return "bc"
+    if "method" in cfg and "data" in cfg:
+        return "pretrain"
+    return None
+
+
+def refuse_other_run(out: Path, kind: str) -> None:
+    """One line when --out holds a run of another kind (its checkpoints would be resumed or overwritten as this one's)."""
+    other = run_kind(out)
+    if other is not None and other != kind:
+        raise ValueError(f"{out}: holds {RUN_KINDS[other]}, not {RUN_KINDS[kind]}; choose another --out")
+
+
 def resolve_run_checkpoint(path: Path, which: str, weights: str, kind: str) -> Path:
     """A checkpoint folder (holding `weights`), or RUN/checkpoints/<which> (best falls back to last); ValueError
     naming what was expected otherwise."""
@@ -128,17 +155,47 @@ def prune_checkpoints(ckpts: Path, newest: int | None = 0, linked: tuple[str, ..
             shutil.rmtree(d)
 
 
-def load_checkpoint(directory: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None = None) -> dict:
-    """Restore model, optimizer and RNG in place; returns state.json."""
+def load_checkpoint(directory: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None = None,
+                    needs: tuple[str, ...] = ("step",)) -> dict:
+    """Restore model, optimizer and RNG in place; returns state.json (a dict holding `needs`, integer step and
+    epoch). Every file is read and checked before anything is restored: a truncated, missing or mismatched one is
+    one ValueError line naming it."""
     directory = Path(directory).resolve()
-    model.load_state_dict(load_file(str(directory / "model.safetensors")))
+    hint = f"resume from an earlier checkpoint (point {directory.parent / 'last'} at it) or start a new --out"
+
+    def bad(name: str, why) -> ValueError:
+        return ValueError(f"{directory / name}: damaged checkpoint ({why}); {hint}")
+
+    files = {}
+    for name in ("model", "rng") + (("optimizer",) if optimizer is not None else ()):
+        try:
+            files[name] = load_file(str(directory / f"{name}.safetensors"))
+        except Exception as e:  # noqa: BLE001  (safetensors raises its own error type for a damaged header)
+            raise bad(f"{name}.safetensors", e) from None
+    try:
+        state = json.loads((directory / "state.json").read_text())
+    except (OSError, ValueError) as e:
+        raise bad("state.json", e) from None
+    if not isinstance(state, dict) or any(k not in state for k in needs):
+        raise bad("state.json", f"it holds no {', '.join(needs)}")
+    if any(k in state and not isinstance(state[k], int) for k in ("step", "epoch")):
+        raise bad("state.json", "its step or epoch is not a whole number")
+    if "cpu" not in files["rng"]:
+        raise bad("rng.safetensors", "no cpu generator state")
+    try:
+        model.load_state_dict(files["model"])
+    except RuntimeError as e:
+        raise bad("model.safetensors", str(e).splitlines()[0]) from None
     if optimizer is not None:
-        load_optimizer_tensors(optimizer, load_file(str(directory / "optimizer.safetensors")))
-    rng = load_file(str(directory / "rng.safetensors"))
+        try:
+            load_optimizer_tensors(optimizer, files["optimizer"])
+        except (KeyError, ValueError, RuntimeError, IndexError) as e:
+            raise bad("optimizer.safetensors", f"{type(e).__name__}: {e}") from None
+    rng = files["rng"]
     torch.set_rng_state(rng["cpu"])
     if torch.cuda.is_available() and "cuda0" in rng:
         torch.cuda.set_rng_state_all([rng[f"cuda{i}"] for i in range(torch.cuda.device_count()) if f"cuda{i}" in rng])
-    return json.loads((directory / "state.json").read_text())
+    return state
 
 
 def keep_dataset_metadata(demos: Path, dst: Path) -> None:

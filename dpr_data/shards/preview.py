@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import ShardError
+from ..errors import ConfigError, ShardError
 from ..shards.decode import decode_member
 from .manifest import STATE_ONLY, read_manifest, state_only
 from .writer import iter_tar_samples
@@ -26,9 +26,26 @@ def _tile(ext: str, img: np.ndarray) -> np.ndarray:
     return img[..., ::-1] if img.ndim == 3 else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp")
+
+
+def check_preview_path(path: str | os.PathLike) -> Path:
+    """One ConfigError line unless `path` can take an image: a known image suffix, not a folder, and no file where a
+    parent folder must go."""
+    path = Path(path)
+    if path.suffix.lower() not in IMAGE_SUFFIXES:
+        raise ConfigError(f"--preview {path}: name an image file ({', '.join(IMAGE_SUFFIXES)})")
+    if path.is_dir():
+        raise ConfigError(f"--preview {path}: is a folder; name an image file in it")
+    blocked = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+    if blocked is not None:
+        raise ConfigError(f"--preview {path}: {blocked} is a file, not a folder")
+    return path
+
+
 def write_preview(out: str | os.PathLike, path: str | os.PathLike, samples: int = 8) -> Path:
-    """Write a PNG of up to `samples` samples (spread over the splits), one row each, key written on it."""
-    out, path = Path(out), Path(path)
+    """Write an image of up to `samples` samples (spread over the splits), one row each, key written on it."""
+    out, path = Path(out), check_preview_path(path)
     m = read_manifest(out)
     if state_only(m):  # no shard to scan
         raise ShardError(f"{out}: {STATE_ONLY}: no images to preview")
@@ -52,5 +69,10 @@ def write_preview(out: str | os.PathLike, path: str | os.PathLike, samples: int 
     width = max(r.shape[1] for r in rows)
     sheet = np.concatenate([np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows], axis=0)
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), sheet)
+    ok, buf = cv2.imencode(path.suffix.lower(), sheet)
+    if not ok:
+        raise ConfigError(f"--preview {path}: OpenCV cannot write {path.suffix} images")
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(buf.tobytes())
+    os.replace(tmp, path)
     return path

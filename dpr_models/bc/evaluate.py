@@ -66,8 +66,17 @@ def load_policy(checkpoint: str | os.PathLike, device: str | torch.device = "cpu
 
 
 def resolve_checkpoint(run: Path, which: str = "best") -> Path:
-    """A checkpoint folder, or RUN/checkpoints/<which> (best falls back to last)."""
-    return resolve_run_checkpoint(run, which, "model.safetensors", "bc")
+    """A checkpoint folder, or RUN/checkpoints/<which> (best falls back to last); one line unless it is a bc one
+    (a pretraining run's checkpoints hold model.safetensors too)."""
+    ckpt = resolve_run_checkpoint(run, which, "model.safetensors", "bc")
+    try:
+        cfg = json.loads((ckpt / "config.json").read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{ckpt}: not a bc checkpoint (config.json: {e})") from None
+    if not isinstance(cfg, dict) or not {"spec", "policy", "demos"} <= set(cfg):
+        what = "a dpr-train pretrain checkpoint" if isinstance(cfg, dict) and "method" in cfg else "not a bc checkpoint"
+        raise ValueError(f"{ckpt}: {what}; dpr-train eval acts with a dpr-train bc (or dapg) run")
+    return ckpt
 
 
 def _video_frame(views: list[np.ndarray]) -> np.ndarray:

@@ -31,6 +31,7 @@ from ..checkpoint import (
     link,
     load_checkpoint,
     prune_checkpoints,
+    refuse_other_run,
     resume_mismatch,
     save_checkpoint,
     write_json_atomic,
@@ -85,6 +86,7 @@ def train(cfg: BCConfig) -> dict:
     optimizer = torch.optim.AdamW(policy.param_groups(cfg.lr, cfg.weight_decay))
     config = {**cfg.to_json(), "spec": spec}
     total = cfg.epochs * len(loader)
+    refuse_other_run(out, "bc")
     start, step, best = 0, 0, None
     if cfg.resume:
         if not (ckpts / "last").exists():
@@ -99,7 +101,7 @@ def train(cfg: BCConfig) -> dict:
             if why:
                 raise ValueError(f"{out}: --resume over other data: {cfg.demos}: {why}; start a new --out (or "
                                  "restore the demos the run began on)")
-        state = load_checkpoint(ckpts / "last", policy, optimizer)
+        state = load_checkpoint(ckpts / "last", policy, optimizer, needs=("epoch", "step"))
         start, step, best = state["epoch"] + 1, state["step"], state.get("best")
     elif (ckpts / "last").exists():
         raise ValueError(f"{out}: holds checkpoints; pass --resume to continue or choose another --out")

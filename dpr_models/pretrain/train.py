@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from dpr_data.loaders import FinishViews, ShardRoot, fingerprint, pair_loader, pretrain_loader
 
-from ..checkpoint import load_checkpoint, prune_checkpoints, save_checkpoint
+from ..checkpoint import load_checkpoint, prune_checkpoints, refuse_other_run, save_checkpoint
 from ..devices import bf16_autocast, resolve_device
 from ..errors import check_finite_loss
 from ..global_bn import convert_to_global_bn
@@ -66,6 +66,7 @@ def train(cfg: PretrainConfig) -> dict:
         views = loader.transform
     finish = FinishViews()  # the device half of the chosen augment mode
     total = cfg.epochs * len(loader)
+    refuse_other_run(out, "pretrain")
     step = 0
     data = fingerprint(ShardRoot(cfg.data).manifest())
     if cfg.resume:
@@ -75,7 +76,7 @@ def train(cfg: PretrainConfig) -> dict:
         changed = cfg.resume_mismatch(saved)
         if changed:
             raise ValueError(f"{out}: --resume with other options than the run's: {'; '.join(changed)}")
-        state = load_checkpoint(ckpts / "last", model, optimizer)
+        state = load_checkpoint(ckpts / "last", model, optimizer, needs=("step", "loader"))
         if state.get("data", data) != data:  # runs from before the fingerprint resume as they did
             raise ValueError(f"{out}: --resume over other data: {cfg.data} holds another build than the one this run "
                              f"began on (its shards' fingerprint {data[:12]}, the run's {state['data'][:12]}); start a "

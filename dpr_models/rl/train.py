@@ -35,6 +35,7 @@ from ..checkpoint import (
     load_optimizer_tensors,
     optimizer_tensors,
     prune_checkpoints,
+    refuse_other_run,
     resume_mismatch,
     write_json_atomic,
 )
@@ -209,6 +210,7 @@ def train(cfg: RLConfig) -> dict:
     if cfg.sim_backend == "physx_cuda" and device.type != "cuda":
         raise ValueError("--sim-backend physx_cuda trains on the GPU: pass --device cuda (or auto on a CUDA machine)")
     out, ckpts = Path(cfg.out), Path(cfg.out) / "checkpoints"
+    refuse_other_run(out, "rl")
     control_mode = check_demos(Path(cfg.demos), cfg.task, cfg.control_mode)
     state = None
     if cfg.resume:

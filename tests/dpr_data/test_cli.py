@@ -69,3 +69,16 @@ def test_the_cli_starts_without_torch():
             "if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert r.stdout.strip() == "[]"
+
+
+def test_inspect_refuses_a_preview_that_cannot_be_an_image_before_printing(shards_skip2, tmp_path, capsys):
+    from dpr_data.cli import main
+
+    (tmp_path / "afile").write_text("x")
+    for bad, says in [(tmp_path / "sheet.txt", "name an image file"), (tmp_path / "afile" / "s.png", "is a file, not a folder"),
+                      (tmp_path, "name an image file")]:
+        assert main(["inspect", str(shards_skip2), "--preview", str(bad)]) == 1
+        out, err = capsys.readouterr()
+        assert out == "" and err.count("\n") == 1 and says in err, err
+    assert main(["inspect", str(shards_skip2), "--preview", str(tmp_path / "new" / "sheet.jpg")]) == 0
+    assert (tmp_path / "new" / "sheet.jpg").read_bytes()[:2] == b"\xff\xd8"  # written as the suffix says

@@ -198,3 +198,45 @@ def test_resume_over_data_rebuilt_under_the_run_is_refused(shards, tmp_path):
     (data / "manifest.json").write_text(saved)
     train(cfg(data, run, max_steps=3, resume=True))
     assert [int(r["step"]) for r in metrics(run)] == [1, 2, 3]
+
+
+@pytest.mark.parametrize("damage,says", [
+    (lambda d: (d / "optimizer.safetensors").write_bytes((d / "optimizer.safetensors").read_bytes()[:100]),
+     "optimizer.safetensors: damaged checkpoint"),
+    (lambda d: (d / "model.safetensors").unlink(), "model.safetensors: damaged checkpoint"),
+    (lambda d: (d / "state.json").write_text("[1, 2]"), "state.json: damaged checkpoint (it holds no step, loader)"),
+    (lambda d: (d / "state.json").write_text('{"step": "2", "loader": {}}'), "its step or epoch is not a whole number"),
+    (lambda d: (d / "state.json").write_text('{"step": 2'), "state.json: damaged checkpoint"),
+])
+def test_resume_from_a_damaged_checkpoint_is_one_line_naming_the_file(shards, tmp_path, capsys, damage, says):
+    from dpr_models.cli import main
+
+    run = tmp_path / "r"
+    args = ["pretrain", "--data", str(shards), "--out", str(run), "--batch-size", "4", "--epochs", "4",
+            "--low-resolution", "64", "--high-resolution", "96", "--num-workers", "0", "--no-progress", "--no-bf16",
+            "--max-steps", "2", "--checkpoint-every", "2"]
+    assert main(args) == 0
+    damage((run / "checkpoints" / "last").resolve())
+    capsys.readouterr()
+    assert main([*args, "--resume"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0] and "Traceback" not in err[0], err
+
+
+def test_an_out_holding_another_kind_of_run_is_refused(shards, tmp_path):
+    import json
+
+    from dpr_models.cli import main
+
+    other = tmp_path / "rl"
+    (other / "checkpoints" / "last").mkdir(parents=True)
+    (other / "config.json").write_text(json.dumps({"kind": "dpr-rl-expert", "task": "PickCube-v1"}))
+    for resume in (False, True):
+        with pytest.raises(ValueError, match="holds a dpr-train dapg run, not a dpr-train pretrain run"):
+            train(cfg(shards, other, max_steps=1, resume=resume))
+    assert main(["eval", "--policy", str(tmp_path / "p")]) == 1  # nothing there yet
+    train(cfg(shards, tmp_path / "p", max_steps=1))
+    with pytest.raises(ValueError, match="a dpr-train pretrain checkpoint; dpr-train eval acts with"):
+        from dpr_models.bc.evaluate import resolve_checkpoint
+
+        resolve_checkpoint(tmp_path / "p")
