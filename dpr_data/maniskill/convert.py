@@ -11,7 +11,9 @@ Every trajectory of the file is kept (its success is recorded); trajectory ids a
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
 import os
 import shutil
 from collections.abc import Iterator
@@ -33,6 +35,8 @@ from .crosscheck import check_file, episode_seed
 from .observations import camera_images, proprio_groups, task_goal
 from .output import KIND, STAGING, StagedTrajectory, clear_task_output, load_staged, stage_trajectory, write_task_output
 from .trajectory import Trajectory, check_finite_actions
+
+log = logging.getLogger(__name__)
 
 
 @contextmanager
@@ -158,6 +162,8 @@ def _convert(cfg: ConvertDemosConfig) -> Manifest:
             control_mode = file_mode if observed else cfg.control_mode
             _preflight(h5, episodes, observed, task, cfg.depth, path)
         final = as_path(cfg.out, OutputError) / task  # a folder, or a URL published to when complete
+        if observed:  # options for replayed files only: recorded as their defaults, so reruns and cards agree
+            cfg = _without_replay_options(cfg, path)
         old, out = begin_output(final, KIND, cfg.output_config(), cfg.overwrite, clear_task_output)  # out: final or staging
         if old is not None and old.complete:
             commit_output(out, final, clear_task_output)  # a URL's publish finished if it was cut short
@@ -271,6 +277,19 @@ def _convert_units(cfg: ConvertDemosConfig, h5: h5py.File, path: Path, task: str
                 yield int(ep["episode_id"]), f.result()
             except UnitLost as e:  # its worker died on every retry: what is staged stays, a rerun resumes
                 raise SourceError(f"{path}:traj_{ep['episode_id']}: {e}") from None
+
+
+REPLAY_ONLY = ("image_size", "control_mode")  # what a file with observations keeps as it is
+
+
+def _without_replay_options(cfg: ConvertDemosConfig, path) -> ConvertDemosConfig:
+    """`cfg` with the options that only shape a replay (a file without observations) at their defaults, each one
+    given otherwise named in a warning: a file's own observations are converted as they are."""
+    defaults = {f.name: f.default for f in dataclasses.fields(ConvertDemosConfig) if f.name in REPLAY_ONLY}
+    given = {k: getattr(cfg, k) for k in REPLAY_ONLY if getattr(cfg, k) != defaults[k]}
+    for k, v in given.items():
+        log.warning("--%s %s has no effect: %s holds observations, converted as they are", k.replace("_", "-"), v, path)
+    return dataclasses.replace(cfg, **defaults) if given else cfg
 
 
 def _preflight(h5: h5py.File, episodes: list[dict], observed: bool, task: str, depth: bool, path: Path) -> None:

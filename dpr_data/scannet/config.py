@@ -60,6 +60,7 @@ class BuildScanNetConfig:
         if not 0.0 <= self.max_invalid_depth <= 1.0:
             raise ConfigError(f"--max-invalid-depth must be in [0, 1], got {self.max_invalid_depth}")
         w, h = self.out_size  # validates
+        object.__setattr__(self, "size", f"{w}x{h}")  # one spelling (320X240 is 320x240): the manifest and reruns compare it
         if not 1 <= self.jpeg_quality <= 100:
             raise ConfigError(f"--jpeg-quality must be in [1, 100], got {self.jpeg_quality}")
         if not 0.0 < self.fraction <= 1.0:

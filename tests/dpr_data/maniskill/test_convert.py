@@ -274,3 +274,18 @@ def test_a_failed_overwrite_keeps_the_previous_demos_and_a_rerun_replaces_them(t
     monkeypatch.undo()
     m = convert(MS3, out, count=3, overwrite=True)
     assert m.trajectories == 3 and verify(task).ok and not (task / ".overwrite").exists()
+
+
+def test_replay_options_on_a_file_with_observations_are_said_to_have_no_effect_and_not_recorded(tmp_path, caplog):
+    """--image-size and --control-mode shape a replay only: on a file with its own observations they change nothing,
+    so the manifest (and the card's rebuild command) keep their defaults and a rerun without them is up to date."""
+    import logging
+
+    with caplog.at_level(logging.WARNING):
+        m = convert(MS3, tmp_path / "out", count=2, image_size=64, control_mode="pd_joint_pos")
+    said = " ".join(r.getMessage() for r in caplog.records)
+    assert "--image-size 64 has no effect" in said and "--control-mode pd_joint_pos has no effect" in said
+    assert m.config["image_size"] == 128 and m.config["control_mode"] == "pd_ee_delta_pose"
+    assert m.model_extra["image_size"] != 64 and m.model_extra["control_mode"] == "pd_ee_delta_pose"
+    again = convert(MS3, tmp_path / "out", count=2)  # the same build: not refused as "built with other options"
+    assert again.config == m.config

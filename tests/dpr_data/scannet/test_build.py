@@ -384,3 +384,9 @@ def test_ctrl_c_with_several_workers_is_one_line_and_the_build_resumes(when, sam
     ref = tmp_path / "ref"
     build_scannet(cfg(sample_source, ref, frame_skip=1, shard_max_samples=8))
     assert tree_bytes(out) == tree_bytes(ref)
+
+
+def test_a_size_spelt_otherwise_is_the_same_option():
+    """--size 320X240 is 320x240: the manifest records one spelling, so a rerun is not refused as 'other options'."""
+    a, b = (BuildScanNetConfig(source="/src", out="/out", size=s) for s in ("320X240", "320x240"))
+    assert a.size == b.size == "320x240" and a.output_config() == b.output_config()
