@@ -38,6 +38,10 @@ def run(cmd) -> int:
         from .pretrain.train import train
 
         row = train(cmd)
+        if row.get("nothing_to_do"):
+            print(f"{cmd.out}: already trained to step {row['step']}; nothing to do (a larger --epochs or --max-steps "
+                  "continues it)")
+            return 0
         print(f"{cmd.out}: step {row.get('step')}, loss {row.get('loss', float('nan')):.4f}")
         return 0
     if isinstance(cmd, BCConfig):
@@ -45,6 +49,10 @@ def run(cmd) -> int:
 
         row = train(cmd)
         best = row.get("best")
+        if row.get("nothing_to_do"):
+            print(f"{cmd.out}: already trained to epoch {row['epoch']}; nothing to do (a larger --epochs continues it)"
+                  + (f"; best success rate {best['success_rate']:.0%} (epoch {best['epoch']})" if best else ""))
+            return 0
         print(f"{cmd.out}: epoch {row.get('epoch')}, train loss {row.get('train_loss', float('nan')):.4f}"
               + (f", best success rate {best['success_rate']:.0%} (epoch {best['epoch']})" if best else ""))
         return 0

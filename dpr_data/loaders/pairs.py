@@ -40,7 +40,7 @@ from ..shards.manifest import SplitRecord
 from .cells import ENCODER_STRIDE, feature_cells
 from .plan import ShardSpan
 from .pretrain import VIEW1, VIEW2, augment_view
-from .root import ShardRoot, check_kind
+from .root import ShardRoot, check_complete, check_kind
 from .stream import MAKE_UP_PASSES, dist_info, iter_span
 
 log = logging.getLogger(__name__)
@@ -365,6 +365,7 @@ class PairLoader:
         self.root = ShardRoot(path)
         manifest = self.root.manifest()
         check_kind(manifest, "scannet", self.root)
+        check_complete(manifest, self.root)
         bad = self.root.damaged(manifest.splits[split].shards) if split in manifest.splits else []
         for _, why in bad:
             log.warning("skipped %s", why)

@@ -18,7 +18,7 @@ import os
 
 from ..errors import DprDataError
 from ..shards.decode import decode_member
-from .root import ShardRoot
+from .root import ShardRoot, check_complete
 
 
 def decode_sample(sample: dict) -> dict:
@@ -30,6 +30,7 @@ def split_urls(path: str | os.PathLike, split: str) -> list[str]:
     """The shards of `split` in manifest order (local paths or the URLs of an fsspec root)."""
     root = ShardRoot(path)
     manifest = root.manifest()
+    check_complete(manifest, root)
     if split not in manifest.splits:
         raise ValueError(f"{root}: no split {split!r} (it has {', '.join(manifest.splits) or 'none'})")
     bad = root.damaged(manifest.splits[split].shards)  # Ray would read a cut shard's first samples as all it has

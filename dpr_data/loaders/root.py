@@ -29,6 +29,14 @@ def check_kind(manifest, kind: str | None, root) -> None:
         raise DprDataError(f"{root}: holds {got}, not {KINDS.get(kind, kind)}")
 
 
+def check_complete(manifest, root) -> None:
+    """One DataError line for a build that has not finished (its manifest says so): its splits may be empty or
+    partial, which a loader would otherwise report as a symptom ("no shards for split 'train'")."""
+    if not manifest.complete:
+        raise DprDataError(f"{root}: an unfinished build (its manifest says complete: false); rerun the command that "
+                           "made it to finish it")
+
+
 class ShardRoot:
     def __init__(self, path: str | os.PathLike | ShardRoot):
         if isinstance(path, ShardRoot):

@@ -20,7 +20,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..shards.decode import DecodeError
 from .plan import ShardSpan, plan_worker, samples_per_rank
-from .root import ShardRoot, check_kind
+from .root import ShardRoot, check_complete, check_kind
 
 log = logging.getLogger(__name__)
 
@@ -190,6 +190,7 @@ class ShardLoader:
         self.reader = reader or iter_span  # (root, span) -> (key, members) of the span's samples, in order
         self.manifest = self.root.manifest()
         check_kind(self.manifest, kind, self.root)
+        check_complete(self.manifest, self.root)
         if split not in self.manifest.splits or not self.manifest.splits[split].shards:
             raise ValueError(f"{self.root}: no shards for split {split!r} (has: {', '.join(self.manifest.splits)})")
         self.split = split

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import DprDataError
 from ..shards.decode import DecodeError, decode_member
 from .plan import ShardSpan
-from .root import ShardRoot, check_kind
+from .root import ShardRoot, check_complete, check_kind
 from .stream import iter_span
 
 KIND = "maniskill-demos"
@@ -55,8 +55,7 @@ class DemoTrajectories:
 def _demos_manifest(root: ShardRoot, split: str):
     manifest = root.manifest()
     check_kind(manifest, KIND, root)
-    if not manifest.complete:
-        raise DprDataError(f"{root}: an unfinished build (rerun the command that made it)")
+    check_complete(manifest, root)
     if split not in manifest.splits:
         raise DprDataError(f"{root}: no {split!r} split (has {', '.join(manifest.splits) or 'none'})")
     return manifest

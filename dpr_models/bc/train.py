@@ -139,7 +139,7 @@ def train(cfg: BCConfig) -> dict:
     # wall time of the run so far (set-up and feature caching, training, evaluation), summed over its resumes
     clock = t0 - (float(kept[-1]["seconds"]) if kept and kept[-1].get("seconds") else 0.0)
     autocast = bf16_autocast(device, cfg.bf16)
-    row: dict = {}
+    row: dict = {"epoch": start - 1, "nothing_to_do": True}  # replaced by the first epoch's metrics
     bar = tqdm(total=total, initial=step, unit="step", desc="bc", disable=not cfg.progress, dynamic_ncols=True)
     policy.train()
     for epoch in range(start, cfg.epochs):

@@ -102,7 +102,7 @@ def train(cfg: PretrainConfig) -> dict:
     last_stop = min(total, cfg.max_steps) if cfg.max_steps else total
     bar = tqdm(total=last_stop, initial=step, unit="step", desc=f"pretrain {cfg.method}",
                disable=not cfg.progress or rank != 0, dynamic_ncols=True)
-    row: dict = {}
+    row: dict = {"step": step, "nothing_to_do": True}  # replaced by the first step's metrics
     autocast = bf16_autocast(device, cfg.bf16, warn=rank == 0)
     t = time.perf_counter()
     while step < last_stop:

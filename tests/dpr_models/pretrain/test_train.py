@@ -240,3 +240,16 @@ def test_an_out_holding_another_kind_of_run_is_refused(shards, tmp_path):
         from dpr_models.bc.evaluate import resolve_checkpoint
 
         resolve_checkpoint(tmp_path / "p")
+
+
+def test_resuming_a_finished_run_says_there_is_nothing_to_do(shards, tmp_path, capsys):
+    from dpr_models.cli import main
+
+    args = ["pretrain", "--data", str(shards), "--out", str(tmp_path / "r"), "--batch-size", "4", "--epochs", "4",
+            "--low-resolution", "64", "--high-resolution", "96", "--num-workers", "0", "--no-progress", "--no-bf16",
+            "--max-steps", "1"]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert main([*args, "--resume"]) == 0
+    out = capsys.readouterr().out
+    assert "already trained to step 1; nothing to do" in out and "nan" not in out, out
