@@ -57,10 +57,34 @@ def _check_answers(address: str) -> None:
     if not host or not port:
         raise EngineError(f"Ray address {address!r}: expected HOST:PORT, ray://HOST:PORT or auto")
     try:
-        socket.create_connection((host, port), timeout=CONNECT_TIMEOUT).close()
+        grpc = _speaks_grpc(host, port)
     except OSError as e:
         raise EngineError(f"Ray cluster at {address} does not answer ({e.strerror or e}); start one with "
                           "`ray start --head`, or leave out --ray-address to run a local Ray") from None
+    if not grpc:  # ray.init would retry such a server for minutes
+        raise EngineError(f"{address} answers, but not as a Ray head (no gRPC there: is it the dashboard's port, or "
+                          "another service? a head's address is the GCS port `ray start --head` prints, 6379 by default)")
+
+
+HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes(9)[:3] + b"\x04" + bytes(5)  # + an empty SETTINGS frame
+
+
+def _speaks_grpc(host: str, port: int) -> bool:
+    """Whether the server at host:port answers the HTTP/2 connection preface with a SETTINGS frame, as every gRPC
+    server (a Ray head's GCS, a Ray Client server) does at once; an HTTP/1 or silent server does not. OSError when
+    nothing accepts the connection within CONNECT_TIMEOUT."""
+    with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT) as s:
+        try:
+            s.sendall(HTTP2_PREFACE)
+            head = b""
+            while len(head) < 9:
+                chunk = s.recv(9 - len(head))
+                if not chunk:
+                    break
+                head += chunk
+        except (TimeoutError, ConnectionError):
+            return False
+    return len(head) == 9 and head[3] == 0x04
 
 
 def _import_ray():

@@ -153,3 +153,30 @@ def test_unknown_engine_is_refused():
             pass
     with task_pool("local", 1) as pool:
         assert pool.capacity == 1 and wait([pool.submit(abs, -2)])[0].pop().result() == 2
+
+
+def test_an_address_that_answers_but_is_not_a_ray_head_is_one_line_at_once(ray_local, monkeypatch):
+    """A head's GCS speaks gRPC (an HTTP/2 SETTINGS frame answers the preface); an HTTP/1 server or one that accepts
+    and stays silent is refused within the connect timeout, where ray.init would retry it for minutes."""
+    import http.server
+    import socket
+    import threading
+
+    from dpr_data.engines import ray_engine
+
+    gcs = ray_local.get_runtime_context().gcs_address
+    host, port = gcs.rsplit(":", 1)
+    assert ray_engine._speaks_grpc(host, int(port))  # the real head of the session's local Ray
+    monkeypatch.setattr(ray_engine, "CONNECT_TIMEOUT", 2.0)
+    web = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
+    silent = socket.create_server(("127.0.0.1", 0))
+    threading.Thread(target=web.serve_forever, daemon=True).start()
+    try:
+        for server in (web.server_address[1], silent.getsockname()[1]):
+            t = time.time()
+            with pytest.raises(EngineError, match=f"127.0.0.1:{server} answers, but not as a Ray head"):
+                ray_engine._check_answers(f"127.0.0.1:{server}")
+            assert time.time() - t < 10
+    finally:
+        web.shutdown()
+        silent.close()
