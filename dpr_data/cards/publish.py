@@ -2,8 +2,16 @@
 
 DEST is a local folder or any fsspec URL. Every file goes to a hidden temporary name at DEST, is read back
 and its sha256 compared (shards against the manifest's records, the other files against this folder's);
-only when every copy is right are they renamed into place, card last. A corrupt copy is refused with one
-line and the temporaries removed: what DEST held before is left as it was.
+only when every copy is right are they put in place. A corrupt copy is refused with one line and the
+temporaries removed: what DEST held before is left as it was.
+
+Putting them in place, as builds to stores do (shards/remote.py): a ledger (DEST/.dpr-publish.json) first
+records the files this build brings and the earlier build's files it lacks (its manifest's shards, which a card's
+`data_files` glob would otherwise still match); then DEST's manifest is removed, so no reader sees old metadata
+over new shards while files move; the files are moved, the stale ones removed, the manifest moved last and the
+ledger removed. A publish killed on the way leaves DEST without a manifest (no build, as every reader sees it);
+its rerun removes the temporaries any earlier publish left (`.NAME.<8 hex>.tmp`), reads the ledger's stale list
+and finishes.
 
 `hf://datasets/OWNER/NAME` goes through huggingface_hub's HfApi.upload_folder instead (the Hub hashes
 what it receives itself). ScanNet-derived builds are created as private repositories: switch gating on
@@ -13,8 +21,10 @@ in the repository's settings before sharing them.
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
+import re
 import secrets
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
@@ -91,6 +101,11 @@ def _check_ready(out: Path) -> None:
     m = read_manifest(out)
     if not m.complete:
         raise PublishError(f"{out}: the build is not complete (rerun it to finish before publishing)")
+    from ..loaders.root import ShardRoot
+
+    bad = ShardRoot(out).damaged([s for rec in m.splits.values() for s in rec.shards])  # a stat each: before any copy
+    if bad:
+        raise PublishError(f"{bad[0][1]}; run `dpr-data verify {out}`; nothing published")
     problems = check_card(out)
     if problems:
         raise PublishError(f"{problems[0]} (and {len(problems) - 1} more); rewrite it with `dpr-data card {out}`"
@@ -108,6 +123,8 @@ def publish_fsspec(out: Path, dest: str) -> PublishReport:
     tag = secrets.token_hex(4)
     staged: list[tuple[str, str]] = []  # (temporary, final)
     report = PublishReport(dest)
+    ledger = _read_ledger(fs, root, dest)
+    _remove(fs, _temporaries(fs, root))  # of publishes killed before they finished
     try:
         for f in files:
             final = str(PurePosixPath(root) / f.rel)
@@ -126,10 +143,61 @@ def publish_fsspec(out: Path, dest: str) -> PublishReport:
     except BaseException:
         _remove(fs, [t for t, _ in staged])
         raise
-    for tmp, final in staged:  # every copy is verified: put them in place, the card last
+    # every copy is verified: record what moves and what goes, take the old manifest away, move, manifest last
+    brought = {f.rel for f in files}
+    old = _dest_manifest(fs, root)
+    stale = {s.path for rec in (old.splits.values() if old else ()) for s in rec.shards}
+    stale = sorted(r for r in stale | set(ledger.get("stale", [])) if inside(r) and r not in brought)
+    _write_ledger(fs, root, {"files": sorted(brought), "stale": stale})
+    manifest = str(PurePosixPath(root) / MANIFEST_NAME)
+    if fs.exists(manifest):
+        fs.rm(manifest)
+    for tmp, final in sorted(staged, key=lambda tf: PurePosixPath(tf[1]).name == MANIFEST_NAME):
+        if PurePosixPath(final).name == MANIFEST_NAME and final == manifest:
+            _remove(fs, [str(PurePosixPath(root) / r) for r in stale if fs.exists(str(PurePosixPath(root) / r))])
         fs.mv(tmp, final)
         report.files.append(final)
+    fs.rm(str(PurePosixPath(root) / LEDGER))
     return report
+
+
+LEDGER = ".dpr-publish.json"
+TEMPORARY = re.compile(r"^\..+\.[0-9a-f]{8}\.tmp$")
+
+
+def _read_ledger(fs, root: str, dest: str) -> dict:
+    try:
+        d = json.loads(fs.cat_file(str(PurePosixPath(root) / LEDGER)))
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError) as e:
+        raise PublishError(f"{dest}/{LEDGER}: unreadable ({e}); delete it to publish afresh") from None
+    bad = [r for r in [*d.get("files", []), *d.get("stale", [])] if not inside(r)] if isinstance(d, dict) else [d]
+    if bad:
+        raise PublishError(f"{dest}/{LEDGER}: names {bad[0]!r}, not a path inside {dest}; delete it to publish afresh")
+    return d
+
+
+def _write_ledger(fs, root: str, d: dict) -> None:
+    fs.pipe_file(str(PurePosixPath(root) / LEDGER), json.dumps(d, indent=1, sort_keys=True).encode())
+
+
+def _temporaries(fs, root: str) -> list[str]:
+    if not fs.isdir(root):
+        return []
+    return [p for p in fs.find(root) if TEMPORARY.match(PurePosixPath(p).name)]
+
+
+def _dest_manifest(fs, root: str):
+    """DEST's manifest (None: none, or not one of ours)."""
+    from ..errors import ShardError
+    from ..shards.manifest import parse_manifest
+
+    try:
+        text = fs.cat_file(str(PurePosixPath(root) / MANIFEST_NAME)).decode("utf-8", errors="replace")
+        return parse_manifest(text, MANIFEST_NAME, root)
+    except (FileNotFoundError, ShardError):
+        return None
 
 
 def publish_hub(out: Path, dest: str) -> PublishReport:

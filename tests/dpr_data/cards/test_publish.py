@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import fsspec
 import pytest
 
@@ -127,3 +129,68 @@ def test_the_commands_as_users_run_them(scannet_build, tmp_path):
     assert r.returncode == 0 and "sha256 verified" in r.stdout, r.stderr
     r = dpr_data("card", out, "--samples", "0")
     assert r.returncode == 1 and r.stderr.strip() == "dpr-data: error: --samples must be >= 1, got 0"
+
+
+@pytest.fixture
+def two_builds(sample_source, scannet_build, tmp_path):
+    """The sample in many small shards (published first) and the card fixture's build in fewer (published over it)."""
+    from dpr_data.cards.card import write_card
+    from dpr_data.scannet.build import build_scannet
+    from dpr_data.scannet.config import BuildScanNetConfig
+
+    many = tmp_path / "many"
+    build_scannet(BuildScanNetConfig(source=sample_source, out=many, frame_skip=5, shard_max_samples=2, workers=1,
+                                     progress=False))
+    write_card(many)
+    few = tmp_path / "few"
+    shutil.copytree(scannet_build, few)
+    write_card(few)
+    return many, few
+
+
+def _shards_at(dest) -> set[str]:
+    return {p.relative_to(dest).as_posix() for p in dest.rglob("*.tar")}
+
+
+def test_publishing_over_an_earlier_build_removes_its_extra_shards(two_builds, tmp_path, capsys):
+    many, few = two_builds
+    dest = tmp_path / "dest"
+    assert _publish_cli(many, dest, capsys) == (0, [])
+    assert len(_shards_at(dest)) > len(read_manifest(few).splits["train"].shards)
+    assert _publish_cli(few, dest, capsys) == (0, [])
+    m = read_manifest(dest)
+    assert _shards_at(dest) == {s.path for rec in m.splits.values() for s in rec.shards}  # what the card's glob sees
+    assert set(_tree(dest)) == set(_tree(few)) and verify(dest).ok and check_card(dest) == []
+
+
+def test_a_publish_killed_while_moving_leaves_no_manifest_and_its_rerun_finishes(two_builds, tmp_path, capsys,
+                                                                                monkeypatch):
+    import fsspec.implementations.local as local
+
+    many, few = two_builds
+    dest = tmp_path / "dest"
+    assert _publish_cli(many, dest, capsys) == (0, [])
+    real_mv, moved = local.LocalFileSystem.mv, []
+
+    def killed_after_two(self, a, b, **kw):
+        if len(moved) == 2:
+            raise KeyboardInterrupt  # as a kill between two moves
+        moved.append(b)
+        return real_mv(self, a, b, **kw)
+
+    monkeypatch.setattr(local.LocalFileSystem, "mv", killed_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        publish_mod.publish(few, dest)
+    monkeypatch.setattr(local.LocalFileSystem, "mv", real_mv)
+    assert not (dest / "manifest.json").exists()  # no reader sees the old manifest over the new shards
+    assert any(p.name.endswith(".tmp") for p in dest.rglob(".*")) and (dest / ".dpr-publish.json").exists()
+    assert _publish_cli(few, dest, capsys) == (0, [])
+    assert set(_tree(dest)) == set(_tree(few)) and verify(dest).ok  # stale shards and temporaries gone
+
+
+def test_a_build_with_a_shard_missing_or_cut_is_not_published(carded, tmp_path, capsys):
+    shards = [s.path for rec in read_manifest(carded).splits.values() for s in rec.shards]
+    (carded / shards[0]).unlink()
+    rc, lines = _publish_cli(carded, tmp_path / "d", capsys)
+    assert rc == 1 and len(lines) == 1 and f"{shards[0]}: missing" in lines[0] and "nothing published" in lines[0]
+    assert not (tmp_path / "d").exists()
