@@ -79,6 +79,8 @@ def run_kind(out: Path) -> str | None:
 
 def refuse_other_run(out: Path, kind: str) -> None:
     """One line when --out holds a run of another kind (its checkpoints would be resumed or overwritten as this one's)."""
+    if Path(out).exists() and not Path(out).is_dir():
+        raise ValueError(f"{out}: exists and is not a folder; choose another --out")
     other = run_kind(out)
     if other is not None and other != kind:
         raise ValueError(f"{out}: holds {RUN_KINDS[other]}, not {RUN_KINDS[kind]}; choose another --out")

@@ -234,4 +234,6 @@ def publish(out: str | os.PathLike, dest: str | os.PathLike) -> PublishReport:
         return publish_hub(out, dest)
     if "://" not in dest and Path(dest).resolve() == out.resolve():
         raise PublishError(f"{dest}: is the build folder itself")
+    if "://" not in dest and Path(dest).exists() and not Path(dest).is_dir():
+        raise PublishError(f"{dest}: exists and is not a folder")
     return publish_fsspec(out, dest)

@@ -194,3 +194,10 @@ def test_a_build_with_a_shard_missing_or_cut_is_not_published(carded, tmp_path, 
     rc, lines = _publish_cli(carded, tmp_path / "d", capsys)
     assert rc == 1 and len(lines) == 1 and f"{shards[0]}: missing" in lines[0] and "nothing published" in lines[0]
     assert not (tmp_path / "d").exists()
+
+
+def test_a_dest_that_is_a_file_is_one_line(carded, tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    rc, lines = _publish_cli(carded, tmp_path / "afile", capsys)
+    assert rc == 1 and lines == [f"dpr-data: error: {tmp_path / 'afile'}: exists and is not a folder"]
+    assert (tmp_path / "afile").read_text() == "x"

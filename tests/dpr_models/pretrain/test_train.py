@@ -234,6 +234,9 @@ def test_an_out_holding_another_kind_of_run_is_refused(shards, tmp_path):
     for resume in (False, True):
         with pytest.raises(ValueError, match="holds a dpr-train dapg run, not a dpr-train pretrain run"):
             train(cfg(shards, other, max_steps=1, resume=resume))
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(ValueError, match="afile: exists and is not a folder; choose another --out"):
+        train(cfg(shards, tmp_path / "afile", max_steps=1))
     assert main(["eval", "--policy", str(tmp_path / "p")]) == 1  # nothing there yet
     train(cfg(shards, tmp_path / "p", max_steps=1))
     with pytest.raises(ValueError, match="a dpr-train pretrain checkpoint; dpr-train eval acts with"):
