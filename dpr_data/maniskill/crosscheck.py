@@ -38,6 +38,7 @@ class SimLayout:
     extra: dict[str, int]  # entry -> width, in state_dict mode (a superset of the other modes' entries)
     actors: set[str]
     articulations: set[str]
+    starts: dict[int, dict[str, np.ndarray]]  # seed -> the state a reset from it gives ("actors/cube": (13,), ...)
 
 
 def episode_seed(ep: dict) -> int | None:
@@ -63,9 +64,11 @@ def _widths(tree, prefix: str = "") -> dict[str, int]:
 
 
 @lru_cache(maxsize=32)
-def sim_layout(task: str, control_mode: str, robot: str | None, seed: int = 0) -> SimLayout | None:
-    """The simulator's layout, or None where this ManiSkill cannot make the task (a ManiSkill 2 id, missing assets).
-    Cached: the env is made once per process for each (task, control mode, robot)."""
+def sim_layout(task: str, control_mode: str, robot: str | None, seed: int = 0,
+               seeds: tuple[int, ...] = ()) -> SimLayout | None:
+    """The simulator's layout, or None where this ManiSkill cannot make the task (a ManiSkill 2 id, missing assets),
+    with the state a reset from each of `seeds` gives (7 ms a reset). Cached: the env is made once per process for
+    each (task, control mode, robot, seeds)."""
     from .runtime import SimulatorError, check_task, make_env
 
     try:
@@ -80,8 +83,15 @@ def sim_layout(task: str, control_mode: str, robot: str | None, seed: int = 0) -
         obs, _ = env.reset(seed=seed)  # the file's first episode's seed: a task whose actors vary by episode (YCB)
         state = env.unwrapped.get_state_dict()
         tree = {k: _widths(obs[k]) for k in ("agent", "extra")}
+        starts = {}
+        for s in seeds:
+            env.reset(seed=s)
+            st = env.unwrapped.get_state_dict()
+            starts[s] = {f"{kind}/{name}": np.asarray(v, np.float64).reshape(-1)
+                         for kind in ("actors", "articulations") for name, v in st.get(kind, {}).items()}
         return SimLayout(action_dim=int(np.prod(env.action_space.shape)), agent=tree["agent"], extra=tree["extra"],
-                         actors=set(state.get("actors", {})), articulations=set(state.get("articulations", {})))
+                         actors=set(state.get("actors", {})), articulations=set(state.get("articulations", {})),
+                         starts=starts)
     finally:
         env.close()
 
@@ -153,7 +163,8 @@ def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, 
     (dim,) = dims
     task, robot = env_info.get("env_id"), kwargs.get("robot_uids")
     seed = episode_seed(episodes[0]) or 0
-    layout = sim_layout(task, control_mode, robot if isinstance(robot, str) else None, seed) if simulator else None
+    seeds = tuple(sorted({s for s in map(episode_seed, episodes) if s is not None}))
+    layout = sim_layout(task, control_mode, robot if isinstance(robot, str) else None, seed, seeds) if simulator else None
     who = f"{task}'s {robot or 'default robot'}"
     if layout is None:
         qpos = first["obs/agent/qpos"].shape if observed and "agent/qpos" in first["obs"] else None
@@ -172,6 +183,7 @@ def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, 
             if got and got != names:
                 raise SourceError(f"{js}: says env {task} ({who}), whose {kind} are {sorted(names)}, but "
                                   f"{path}:traj_{first_id} records {sorted(got)}")
+        _check_seeds(h5, episodes, layout, path)  # the right env: now each episode's start
     if observed:
         for part in ("agent", "extra"):
             if part not in first["obs"]:
@@ -186,3 +198,26 @@ def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, 
                 if _width(d.shape) != sim[name]:
                     raise SourceError(f"{js}: says env {task} ({who}), whose obs/{part}/{name} is {sim[name]} wide, "
                                       f"but {path}:traj_{first_id} has width {_width(d.shape)}")
+
+
+SEED_ATOL = 1e-5  # a reset from the recorded seed gives the recorded first state exactly on the CPU (measured: 0)
+
+
+def _check_seeds(h5: h5py.File, episodes: list[dict], layout: SimLayout, path: Path) -> None:
+    """Each episode's first recorded env state is the one a reset from the seed its json gives: a json whose seeds
+    were exchanged or shifted would convert each trajectory under another episode's seed (its goal, its replay)."""
+    for ep in episodes:
+        s = episode_seed(ep)
+        g = h5[f"traj_{ep['episode_id']}"]
+        states = g.get("env_states")
+        if s is None or s not in layout.starts or not isinstance(states, h5py.Group):
+            continue
+        for name, want in layout.starts[s].items():
+            if name not in states:
+                continue
+            rec = np.asarray(states[name][0], np.float64).reshape(-1)
+            if rec.shape != want.shape or not np.allclose(rec, want, rtol=0, atol=SEED_ATOL):
+                raise SourceError(f"{path.with_suffix('.json')}: says traj_{ep['episode_id']} starts from seed {s}, but "
+                                  f"{path}:traj_{ep['episode_id']}'s first state ({name}) is not what a reset from seed "
+                                  f"{s} gives (are the episodes' seeds exchanged, or is this json another file's?)")
+

@@ -241,6 +241,14 @@ def _kw(js, **kw):
      r"says env PushCube-v1 .*whose actors are .* but .* records"),
     (MS3, lambda p: _edit_json(p, lambda js: _kw(js, robot_uids="panda_wristcam")),
      r"whose articulations are \['panda_wristcam'\], but .* records \['panda'\]"),
+    # seeds exchanged between two episodes, or all shifted: each trajectory would convert under another's seed
+    (MS3, lambda p: _edit_json(p, lambda js: (js["episodes"][0].update(episode_seed=1, reset_kwargs={"seed": 1}),
+                                              js["episodes"][1].update(episode_seed=0, reset_kwargs={"seed": 0}))),
+     r"says traj_0 starts from seed 1, but .*traj_0's first state \(.*\) is not what a reset from seed 1 gives"),
+    (MS3_PLAN, lambda p: _edit_json(p, lambda js: [e.update(episode_seed=e["episode_seed"] + 100,
+                                                           reset_kwargs={"seed": e["episode_seed"] + 100})
+                                                  for e in js["episodes"]]),
+     r"says traj_0 starts from seed 100, but"),
 ])
 def test_a_json_that_does_not_describe_its_h5_is_refused(fixture, damage, message, tmp_path):
     """Everything the json claims that the h5 or the simulator can confirm is checked before OUT is touched."""
