@@ -33,7 +33,8 @@ def task_goal(extra: Mapping[str, np.ndarray], where: str = "") -> np.ndarray:
     for key in ("goal_pos", "target"):
         if key in extra:
             return np.asarray(extra[key], np.float32)
-    raise SourceError(f"{where}: observation has no 'goal_pos' or 'target' and the task gives no goal")
+    raise SourceError(f"{where}: observation has no 'goal_pos' or 'target' and dpr knows no goal for this task (its "
+                      "camera observations carry none; dpr_data.maniskill.rollout.GOALS lists the tasks it adds one for)")
 
 
 def proprio_groups(agent: Mapping[str, np.ndarray], extra: Mapping[str, np.ndarray], goal: np.ndarray | None,

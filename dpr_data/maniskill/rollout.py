@@ -43,7 +43,20 @@ def _goal_stack_cube(env) -> np.ndarray:
     return to_numpy(env.cubeB.pose.p) + np.array([0.0, 0.0, 2 * half], np.float32)
 
 
-GOALS: dict[str, Callable] = {"StackCube-v1": _goal_stack_cube}
+def _goal_region(env) -> np.ndarray:
+    # PushCube / PullCube: the target disc's centre, which ManiSkill's obs give as goal_pos in state modes only
+    return to_numpy(env.goal_region.pose.p)
+
+
+def _goal_peg(env) -> np.ndarray:
+    # PegInsertionSide: where the peg must be (ManiSkill's goal_pose: the hole, offset by the peg's head)
+    return to_numpy(env.goal_pose.p)
+
+
+# Tasks whose camera-mode observations carry no goal_pos: the goal as their success test uses it. The motion planner's
+# other tasks (LiftPegUpright, StackPyramid, PlugCharger, PlaceSphere, PullCubeTool) have none yet.
+GOALS: dict[str, Callable] = {"StackCube-v1": _goal_stack_cube, "PushCube-v1": _goal_region,
+                              "PullCube-v1": _goal_region, "PegInsertionSide-v1": _goal_peg}
 
 
 @dataclass(frozen=True)

@@ -264,3 +264,24 @@ def test_a_worker_that_cannot_start_is_one_line(tmp_path):
     assert r.returncode == 1 and "Traceback" not in r.stderr and "BrokenProcessPool" not in r.stderr, r.stderr
     line = r.stderr.strip().splitlines()[-1]
     assert line.startswith("dpr-data: error: PickCube-v1: ") and "pd_bogus" in line, line
+
+
+def test_push_cube_gets_the_goal_its_camera_observations_lack(tmp_path):
+    """PushCube's rgb observations have no goal_pos (ManiSkill gives it in state modes only): the demos record the
+    target disc's centre, as its success test uses it, and the evaluator's first observation carries the same."""
+    from dpr_data.loaders import OnlineObservations
+
+    m = collect_demos(CollectDemosConfig(task="PushCube-v1", out=str(tmp_path), num_trajectories=1, workers=1,
+                                         image_size=32, progress=False))
+    assert m.model_extra["trajectories"] == 1
+    s = task_samples(tmp_path / "PushCube-v1")["000000/0000"]
+    goal = decode_member("npy", s["goal.npy"])
+    assert goal.shape == (3,) and abs(goal[2]) < 0.01  # a disc lying on the table
+    obs = OnlineObservations(tmp_path / "PushCube-v1")
+    env = obs.make_env(5)
+    try:
+        raw, _ = env.reset(seed=int(json.loads(s["json"])["seed"]))
+        _, _, first_goal, _ = obs.arrays(raw, env)
+    finally:
+        env.close()
+    np.testing.assert_array_equal(first_goal[0], goal)
