@@ -21,6 +21,7 @@ import pyarrow as pa
 
 from ..shards.index import write_index
 from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, Manifest, write_json_atomic, write_manifest
+from ..shards.output_dir import remove_unlisted_shards
 from ..shards.pack import SplitPacker
 from .splits import assign_splits
 
@@ -103,6 +104,7 @@ def write_task_output(out: Path, task: str, staged: list[StagedTrajectory], spli
     stats = compute_stats([st for st, sp in zip(staged, splits) if sp == "train"], groups)
     write_json_atomic(out / STATS_NAME, stats)
     write_index(out, pa.Table.from_pylist(sorted(rows, key=lambda r: r["trajectory"]), schema=INDEX_SCHEMA))
+    remove_unlisted_shards(out, manifest)  # an earlier build's extra shards, a killed writer's temporaries
     manifest.complete = True
     write_manifest(out, manifest)
     return manifest

@@ -33,7 +33,7 @@ from ..engines import UnitLost, engine_session, run_units, task_pool
 from ..errors import DprDataError, OutputError, ShardError, SourceError
 from ..shards.index import read_index, write_index
 from ..shards.manifest import INDEX_NAME, MANIFEST_NAME, Manifest, SceneRecord, ShardRecord, write_manifest
-from ..shards.output_dir import begin_output, commit_output
+from ..shards.output_dir import begin_output, commit_output, remove_unlisted_shards
 from ..shards.pack import SplitPacker
 from ..shards.verify import sha256_file
 from ..storage import as_path, identity, is_url, storage_errors
@@ -245,12 +245,9 @@ class _SplitPacker:
 
 
 def _remove_stale_shards(out: Path, manifest: Manifest) -> None:
-    """Shards left by an earlier build of the same options that this build no longer writes."""
-    listed = {s.path for rec in manifest.splits.values() for s in rec.shards}
-    for split in SPLITS:
-        for p in (out / split).glob("scannet-*.tar"):
-            if p.relative_to(out).as_posix() not in listed:
-                p.unlink()
+    """Shards left by an earlier build of the same options that this build no longer writes, and temporaries of
+    writers a kill stopped before their rename."""
+    remove_unlisted_shards(out, manifest)
 
 
 # --- the build --------------------------------------------------------------------------------------

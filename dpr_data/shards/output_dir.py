@@ -143,3 +143,23 @@ def commit_output(target: Path, out, clear: Callable[[Path], None]) -> None:
         dst.parent.mkdir(parents=True, exist_ok=True)
         os.replace(p, dst)
     shutil.rmtree(target)
+
+
+def remove_unlisted_shards(out: Path, manifest: Manifest) -> list[Path]:
+    """Remove from OUT's split folders every shard the manifest does not list (an earlier build's, of the same
+    options, that this one no longer writes) and every hidden temporary (`.NAME.tmp`: a writer killed before its
+    rename), so the folder holds exactly the build; called with every writer closed. Returns what it removed."""
+    listed = {s.path for rec in manifest.splits.values() for s in rec.shards}
+    gone = []
+    for split in manifest.splits:
+        folder = Path(out) / split
+        if not folder.is_dir():
+            continue
+        for p in sorted(folder.iterdir()):
+            rel = p.relative_to(out).as_posix()
+            stale_shard = p.suffix == ".tar" and rel not in listed
+            if p.is_file() and (stale_shard or (p.name.startswith(".") and p.name.endswith(".tmp"))):
+                p.unlink()
+                gone.append(p)
+    return gone
+

@@ -390,3 +390,25 @@ def test_a_size_spelt_otherwise_is_the_same_option():
     """--size 320X240 is 320x240: the manifest records one spelling, so a rerun is not refused as 'other options'."""
     a, b = (BuildScanNetConfig(source="/src", out="/out", size=s) for s in ("320X240", "320x240"))
     assert a.size == b.size == "320x240" and a.output_config() == b.output_config()
+
+
+def test_a_rerun_removes_a_killed_writers_temporaries_and_shards_the_build_does_not_list(sample_source, tmp_path):
+    """As a build killed mid-write leaves them: a hidden `.NAME.tmp` beside the shards, and a shard of an earlier
+    build of the same options that this one no longer writes; the finished rerun holds exactly what it lists."""
+    import json
+
+    from dpr_data.shards.manifest import read_manifest
+    from dpr_data.shards.verify import verify
+
+    out = tmp_path / "out"
+    cfg = BuildScanNetConfig(source=sample_source, out=out, frame_skip=5, workers=1, progress=False)
+    build_scannet(cfg)
+    (out / "train" / ".scannet-train-000001.tar.tmp").write_bytes(b"half a shard")
+    (out / "val" / "scannet-val-000007.tar").write_bytes(b"an earlier build's shard")
+    m = json.loads((out / "manifest.json").read_text())
+    m["complete"] = False  # as the killed build left it
+    (out / "manifest.json").write_text(json.dumps(m))
+    build_scannet(cfg)
+    listed = {s.path for rec in read_manifest(out).splits.values() for s in rec.shards}
+    assert {p.relative_to(out).as_posix() for p in out.rglob("*") if p.parent.name in ("train", "val", "test")} == listed
+    assert verify(out).ok
