@@ -270,3 +270,17 @@ def s3_bucket(s3_server, request):
     name = (re.sub(r"[^a-z0-9-]", "-", request.node.name.lower())[:40].strip("-") + "-" + uuid.uuid4().hex[:8])
     s3fs.S3FileSystem().mkdir(name)
     return name
+
+
+def keep_sizes_in_manifest(out: Path) -> None:
+    """Record each shard's size on disk in OUT's manifest: a test that damages members by rewriting a shard (which
+    changes its size) stands for damage that keeps it (bit flips), which only decoding finds; a shard of another size
+    than the manifest says is left out whole before reading (tests/dpr_data/loaders/test_short_shards.py)."""
+    import json
+
+    m = json.loads((out / "manifest.json").read_text())
+    for rec in m["splits"].values():
+        for s in rec["shards"]:
+            s["num_bytes"] = (out / s["path"]).stat().st_size
+    (out / "manifest.json").write_text(json.dumps(m))
+

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from dpr_data.loaders import bc_loader
-from tests.conftest import FIXTURES
+from tests.conftest import FIXTURES, keep_sizes_in_manifest
 
 MS2 = FIXTURES / "maniskill2" / "PickCube-v0.rgbd.pd_ee_delta_pose.h5"
 
@@ -63,6 +63,7 @@ def test_a_damaged_demos_shard_is_skipped_and_counted_alike_for_any_worker_count
     for i, (k, m) in enumerate(samples):
         w.add(k, {**m, "action.npy": m["action.npy"][:20]} if i % 10 == 3 else m)  # a truncated .npy
     w.close()
+    keep_sizes_in_manifest(out)
     bad = sum(1 for i in range(len(samples)) if i % 10 == 3)
     for workers in (0, 2):
         L = bc_loader(out, batch_size=8, shuffle=False, num_workers=workers)

@@ -9,6 +9,7 @@ import torch
 from dpr_data.loaders.pretrain import DepthPooler, ViewAugment, augment_view, pool_depth, pretrain_loader
 from dpr_data.scannet.build import build_scannet
 from dpr_data.scannet.config import BuildScanNetConfig
+from tests.conftest import keep_sizes_in_manifest
 
 GEOMETRY_ONLY = ViewAugment(blur_p=0, solarize_p=0, jitter_p=0, gray_p=0, flip_p=0.5)
 
@@ -121,6 +122,7 @@ def corrupt_copy(shards, dst, index: int, jpg) -> tuple:
     for i, (k, m) in enumerate(samples):
         w.add(k, {**m, "jpg": jpg(m["jpg"])} if i == index else m)
     w.close()
+    keep_sizes_in_manifest(dst)
     return dst, samples[index][0]
 
 
@@ -306,6 +308,7 @@ def test_a_split_with_nothing_decodable_fails_the_same_way_for_any_worker_count(
     shutil.copytree(shards, out)
     for shard in (out / "train").glob("*.tar"):
         shard.write_bytes(shard.read_bytes()[:700])  # a header and part of one member: nothing decodable
+    keep_sizes_in_manifest(out)  # as if cut where the manifest says they end: only reading finds it
     for workers in (0, 2):
         with pytest.raises(Exception, match=r"no decodable sample in rank 0's share of the split"):
             keys(pretrain_loader(out, "train", batch_size=2, resolution=32, seed=0, num_workers=workers))
