@@ -8,12 +8,25 @@ line with exit 130, never a traceback.
 from __future__ import annotations
 
 import logging
+import re
 import sys
 from collections.abc import Callable, Sequence
 
 
 def error_line(prog: str, msg: str) -> None:
     print(f"{prog}: error: {msg}", file=sys.stderr)
+
+
+WORKER_TRACEBACK = re.compile(r"^Caught \w+ in DataLoader worker process \d+\.\nOriginal Traceback[^\n]*\n"
+                              r"(?:[ \t][^\n]*\n)*(?:[\w.]+: )?(?P<message>.*)\Z", re.S)
+
+
+def message(e: BaseException) -> str:
+    """What `e` says: for an error raised in a DataLoader worker (torch re-raises it in the main process with the
+    worker's traceback as its text), the worker's own message."""
+    text = str(e)
+    m = WORKER_TRACEBACK.match(text)
+    return m.group("message").strip() if m else text
 
 
 def cli_main(prog: str, command: object, run: Callable[[object], int], *, argv: Sequence[str] | None = None,
@@ -25,7 +38,7 @@ def cli_main(prog: str, command: object, run: Callable[[object], int], *, argv: 
     try:
         return run(tyro.cli(command, prog=prog, args=argv))
     except errors as e:
-        error_line(prog, str(e))
+        error_line(prog, message(e))
         return 1
     except KeyboardInterrupt:
         error_line(prog, f"interrupted; {interrupted}")

@@ -147,7 +147,9 @@ def publish_fsspec(out: Path, dest: str) -> PublishReport:
     brought = {f.rel for f in files}
     old = _dest_manifest(fs, root)
     stale = {s.path for rec in (old.splits.values() if old else ()) for s in rec.shards}
-    stale = sorted(r for r in stale | set(ledger.get("stale", [])) if inside(r) and r not in brought)
+    # a killed publish of another build left its files (ledger "files") and what it had yet to remove ("stale")
+    stale |= set(ledger.get("files", [])) | set(ledger.get("stale", []))
+    stale = sorted(r for r in stale if inside(r) and r not in brought)
     _write_ledger(fs, root, {"files": sorted(brought), "stale": stale})
     manifest = str(PurePosixPath(root) / MANIFEST_NAME)
     if fs.exists(manifest):
@@ -170,9 +172,13 @@ def _read_ledger(fs, root: str, dest: str) -> dict:
         d = json.loads(fs.cat_file(str(PurePosixPath(root) / LEDGER)))
     except FileNotFoundError:
         return {}
-    except (OSError, ValueError) as e:
-        raise PublishError(f"{dest}/{LEDGER}: unreadable ({e}); delete it to publish afresh") from None
-    bad = [r for r in [*d.get("files", []), *d.get("stale", [])] if not inside(r)] if isinstance(d, dict) else [d]
+    except ValueError as e:
+        raise PublishError(f"{dest}/{LEDGER}: not json ({e}); delete it to publish afresh") from None
+    if not (isinstance(d, dict) and all(isinstance(d.get(k, []), list) for k in ("files", "stale"))
+            and all(isinstance(r, str) for k in ("files", "stale") for r in d.get(k, []))):
+        raise PublishError(f"{dest}/{LEDGER}: not a publish ledger (lists 'files' and 'stale' of paths); delete it "
+                           "to publish afresh")
+    bad = [r for r in [*d.get("files", []), *d.get("stale", [])] if not inside(r)]
     if bad:
         raise PublishError(f"{dest}/{LEDGER}: names {bad[0]!r}, not a path inside {dest}; delete it to publish afresh")
     return d
@@ -236,4 +242,10 @@ def publish(out: str | os.PathLike, dest: str | os.PathLike) -> PublishReport:
         raise PublishError(f"{dest}: is the build folder itself")
     if "://" not in dest and Path(dest).exists() and not Path(dest).is_dir():
         raise PublishError(f"{dest}: exists and is not a folder")
-    return publish_fsspec(out, dest)
+    from ..storage import storage_errors
+
+    try:
+        with storage_errors(dest, PublishError):
+            return publish_fsspec(out, dest)
+    except OSError as e:  # a local DEST (no permission, disk full, ...): the ledger lets a rerun finish
+        raise PublishError(f"{dest}: {e}; nothing already published is lost, a rerun finishes") from None

@@ -27,6 +27,7 @@ import io
 import logging
 import multiprocessing
 import os
+import tarfile
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,9 +80,13 @@ def _index_rows(root: ShardRoot, split: str) -> list[dict]:
 
 
 def _intrinsics(root: ShardRoot, frame: Frame) -> tuple[np.ndarray, tuple[int, int]]:
-    for _, members in iter_span(root, ShardSpan(frame.shard, frame.position, frame.position + 1)):
-        meta = decode_member("json", members["json"])
-        return np.asarray(meta["intrinsics"], np.float64), (int(meta["width"]), int(meta["height"]))
+    try:
+        for _, members in iter_span(root, ShardSpan(frame.shard, frame.position, frame.position + 1)):
+            meta = decode_member("json", members["json"])
+            return np.asarray(meta["intrinsics"], np.float64), (int(meta["width"]), int(meta["height"]))
+    except (tarfile.TarError, OSError, EOFError, ValueError, KeyError, TypeError, DecodeError) as e:
+        raise DprDataError(f"{root / frame.shard}: sample {frame.key} unreadable ({type(e).__name__}: {e}); run "
+                           f"`dpr-data verify` on the build") from None
     raise DprDataError(f"{root / frame.shard}: sample {frame.key} not found at position {frame.position}")
 
 
@@ -277,7 +282,7 @@ class _PairStream(IterableDataset):
                     if i is not None:
                         got[i] = members if key == plan.frames[i].key else DecodeError(
                             f"{l.root / shard}: sample {span.start + k} is {key}, the index says {plan.frames[i].key}")
-            except (OSError, EOFError, ValueError) as e:
+            except (tarfile.TarError, OSError, EOFError, ValueError) as e:
                 for i in idx:
                     got.setdefault(i, DecodeError(f"unreadable shard {l.root / shard}: {e}"))
         for i in needed:
@@ -377,7 +382,8 @@ class PairLoader:
         self.left_out = [r.path for r, _ in bad]  # shards whose size is not the manifest's: no frame of theirs is paired
         self.plan = plan_pairs(self.root, split, overlap, frozenset(self.left_out))
         self.epoch, self.batches_done = 0, 0
-        self._errors = multiprocessing.Value("q", 0)
+        # each frame of a left-out shard is an anchor (one pair an epoch) lost: counted as the stream counts samples
+        self._errors = multiprocessing.Value("q", sum(r.num_samples for r, _ in bad))
         if self.batches_per_epoch == 0:
             raise ValueError(f"{self.root}: split {split} has {len(self.plan.partners)} frame pairs, too few for batch "
                              f"size {batch_size} on {self.world_size} rank(s) x {max(1, num_workers)} worker(s)")
@@ -401,7 +407,7 @@ class PairLoader:
 
     @property
     def errors(self) -> int:
-        """Pairs skipped so far (undecodable frames), over all workers."""
+        """Pairs skipped so far, over all workers: one per undecodable pair, and one per frame of a left-out shard."""
         return self._errors.value
 
     def _skipped(self, what: str, err: Exception) -> None:

@@ -71,14 +71,18 @@ class ShardRoot:
         return json.loads(self.read_text(rel))
 
     def sizes(self, rels: list[str]) -> list[int | None]:
-        """Each file's size in bytes (None: missing), one stat per file (fsspec: one `sizes` call)."""
+        """Each file's size in bytes (None: missing; UNKNOWN_SIZE: a store that does not say, as an HTTP server
+        without Content-Length), one stat per file."""
         if self.fs is not None:
             out: list[int | None] = []
             for rel in rels:
                 try:
-                    out.append(int(self.fs.size(f"{self.base}/{rel}")))
+                    size = self.fs.size(f"{self.base}/{rel}")
                 except FileNotFoundError:
-                    out.append(None)
+                    size = None
+                else:
+                    size = UNKNOWN_SIZE if size is None else int(size)
+                out.append(size)
             return out
         return [os.stat(p).st_size if os.path.isfile(p) else None for p in (Path(self.base) / r for r in rels)]
 
@@ -90,7 +94,7 @@ class ShardRoot:
         for rec, size in zip(shards, self.sizes([r.path for r in shards])):
             if size is None:
                 bad.append((rec, f"{self.where(rec.path)}: missing (the manifest lists it with {rec.num_samples} samples)"))
-            elif size != rec.num_bytes:
+            elif size != rec.num_bytes and size != UNKNOWN_SIZE:  # unknown: a cut is found while reading (ShortShard)
                 bad.append((rec, f"{self.where(rec.path)}: {size} bytes, the manifest says {rec.num_bytes} (cut short or "
                                  f"replaced; its {rec.num_samples} samples are not read)"))
         return bad
@@ -107,6 +111,9 @@ class ShardRoot:
 
     def __truediv__(self, rel: str) -> str:  # root / "train/x.tar" in messages
         return self.where(rel)
+
+
+UNKNOWN_SIZE = -1  # ShardRoot.sizes of a file whose store gives no size
 
 
 def fingerprint(manifest: Manifest) -> str:

@@ -34,8 +34,8 @@ def dist_info() -> tuple[int, int]:
 
 class ShortShard(EOFError):
     """A shard whose tar ends before the samples the manifest lists (cut at a member boundary, so the tar itself
-    reads as whole): what it lacks is lost, counted and named like the rest of a damaged shard, never made up for
-    silently by reading its first samples again."""
+    reads as whole): what it lacks is lost, counted and named like the rest of a damaged shard. Such a shard is not
+    read again to make up for it (its first samples would come twice): the make-up passes read the other shards."""
 
 
 def iter_span(root: ShardRoot, span: ShardSpan) -> Iterator[tuple[str, dict[str, bytes]]]:
@@ -109,9 +109,11 @@ class _Stream(IterableDataset):
         skip = self.skip_batches[w]
         batch: list[dict] = []
         done, first, passes = 0, True, 0
+        self._broken: set[str] = set()  # shards whose tar failed or ended early: not read again to make up
         while True:
             produced = 0
-            samples = self._samples(own if first else share, rng, count=first)
+            spans = own if first else [s for s in share if s.path not in self._broken]
+            samples = self._samples(spans, rng, count=first)
             if self.shuffle and self.shuffle_buffer > 1:
                 samples = _shuffled(samples, self.shuffle_buffer, rng)
             for s in samples:
@@ -156,6 +158,7 @@ class _Stream(IterableDataset):
                         continue
                     yield sample
             except (tarfile.TarError, EOFError, OSError) as e:  # a truncated or damaged shard: its rest is lost
+                self._broken.add(span.path)
                 self._skipped(f"the rest of {self.root / span.path} (after {seen} samples)", e,
                               max(1, span.stop - span.start - seen), count=count)
 

@@ -10,6 +10,7 @@ simulator's full state.
 from __future__ import annotations
 
 import os
+import tarfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -93,7 +94,7 @@ def demo_trajectories(path: str | os.PathLike, split: str = "train") -> DemoTraj
                                                                np.float32).reshape(-1)
                 seed = info.get("seed")
                 meta[t] = (None if seed is None else int(seed), bool(meta.get(t, (None, False))[1] or info.get("success")))
-        except (KeyError, DecodeError, ValueError, OSError, EOFError) as e:
+        except (KeyError, DecodeError, ValueError, OSError, EOFError, tarfile.TarError) as e:
             raise DprDataError(f"{root / shard.path}: unreadable demo sample ({type(e).__name__}: {e})") from None
     trajs = []
     for t in sorted(steps):

@@ -108,7 +108,7 @@ class RemoteOutput:
                    "done": bool(d["done"]), "replace": d.get("replace")}
         except (OSError, ValueError, KeyError, TypeError):
             return {"files": {}, "sent": {}, "stale": [], "done": True, "replace": None}
-        bad = [f for f in [*out["files"], *out["stale"]] if not inside(f)]
+        bad = [f for f in [*out["files"], *out["sent"], *out["stale"]] if not inside(f)]
         if bad:  # a publish removes the ledger's stale files: none may lie outside the store's folder
             raise OutputError(f"{self.ledger_path}: names {bad[0]!r}, not a path inside {self.url}; delete the ledger "
                               "to publish afresh")

@@ -188,6 +188,38 @@ def test_a_publish_killed_while_moving_leaves_no_manifest_and_its_rerun_finishes
     assert set(_tree(dest)) == set(_tree(few)) and verify(dest).ok  # stale shards and temporaries gone
 
 
+def test_a_publish_killed_while_moving_then_a_publish_of_another_build_leaves_only_the_other(two_builds, tmp_path,
+                                                                                              capsys, monkeypatch):
+    import fsspec.implementations.local as local
+
+    many, few = two_builds
+    dest = tmp_path / "dest"
+    real_mv = local.LocalFileSystem.mv
+
+    def killed_before_the_manifest(self, a, b, **kw):
+        if b.endswith("manifest.json"):
+            raise KeyboardInterrupt
+        return real_mv(self, a, b, **kw)
+
+    monkeypatch.setattr(local.LocalFileSystem, "mv", killed_before_the_manifest)
+    with pytest.raises(KeyboardInterrupt):
+        publish_mod.publish(many, dest)  # into an empty DEST: no manifest there names what was moved
+    monkeypatch.setattr(local.LocalFileSystem, "mv", real_mv)
+    assert len(_shards_at(dest)) > len(_shards_at(few)) and not (dest / "manifest.json").exists()
+    assert _publish_cli(few, dest, capsys) == (0, [])
+    assert set(_tree(dest)) == set(_tree(few)) and verify(dest).ok  # the first build's moved shards are gone
+
+
+@pytest.mark.parametrize("ledger", ['{"stale": null}', '[1]', '{"files": [3]}', "{not json"])
+def test_a_ledger_that_is_not_one_is_one_line_and_nothing_moves(carded, tmp_path, capsys, ledger):
+    dest = tmp_path / "dest"
+    dest.mkdir()
+    (dest / ".dpr-publish.json").write_text(ledger)
+    rc, lines = _publish_cli(carded, dest, capsys)
+    assert rc == 1 and len(lines) == 1 and ".dpr-publish.json" in lines[0] and "delete it" in lines[0], lines
+    assert sorted(p.name for p in dest.iterdir()) == [".dpr-publish.json"]
+
+
 def test_a_build_with_a_shard_missing_or_cut_is_not_published(carded, tmp_path, capsys):
     shards = [s.path for rec in read_manifest(carded).splits.values() for s in rec.shards]
     (carded / shards[0]).unlink()

@@ -97,8 +97,11 @@ def test_a_cut_the_manifest_agrees_with_is_found_while_reading_and_counted(frame
     agree_manifest_with_the_cut(out, rec["path"])
     with caplog.at_level(logging.WARNING):
         L = pretrain_loader(out, "train", batch_size=1, resolution=32, seed=0, shuffle=False)
-        n = sum(len(b["key"]) for b in L)
-    assert n == len(L) and L.errors == rec["num_samples"] - left and L.left_out == []
+        keys = [k for b in L for k in b["key"]]
+    assert len(keys) == len(L) and L.errors == rec["num_samples"] - left and L.left_out == []
+    with tarfile.open(out / rec["path"]) as tar:
+        kept = {m.name.split(".", 1)[0] for m in tar}
+    assert len(kept) == left and all(keys.count(k) == 1 for k in kept)  # the make-up reads the other shards
     assert any(f"ends after {left} samples" in r.getMessage() and rec["path"] in r.getMessage() for r in caplog.records)
     with pytest.raises(ValueError, match=f"ends after {left} samples"):
         [b for b in pretrain_loader(out, "train", batch_size=1, resolution=32, shuffle=False, on_error="raise")]
@@ -147,5 +150,30 @@ def test_frame_pairs_never_pair_a_frame_of_a_cut_shard(frames, tmp_path, caplog)
     with caplog.at_level(logging.WARNING):
         L = pair_loader(out, "train", batch_size=1, resolution=32, overlap=(0.0, 1.0))
     assert L.left_out == [rec["path"]] and any(rec["path"] in r.getMessage() for r in caplog.records)
+    assert L.errors == rec["num_samples"]  # each of its frames an anchor lost
     pairs = [(a, b) for batch in L for a, b in zip(batch["key1"], batch["key2"])]
     assert pairs and not {k for p in pairs for k in p} & lost
+
+
+def test_a_store_that_gives_no_sizes_is_read_and_a_cut_is_still_found(frames, tmp_path):
+    """An HTTP server without Content-Length: fsspec's size() is None, so the size check cannot act; the shards are
+    read and a cut one is named while reading (ShortShard), never a TypeError."""
+    import fsspec
+    from fsspec.implementations.local import LocalFileSystem
+
+    from dpr_data.loaders import pretrain_loader
+
+    class Sizeless(LocalFileSystem):
+        protocol = "sizeless"
+
+        def size(self, path):
+            self.info(path)  # a missing file is still FileNotFoundError
+            return None
+
+    fsspec.register_implementation("sizeless", Sizeless, clobber=True)
+    out = copy(frames, tmp_path / "s")
+    rec = shard_records(out)[0]
+    left = cut_at_sample(out / rec["path"], 2)
+    L = pretrain_loader(f"sizeless://{out}", "train", batch_size=1, resolution=32, seed=0, shuffle=False)
+    keys = [k for b in L for k in b["key"]]
+    assert L.left_out == [] and L.errors == rec["num_samples"] - left and len(keys) == len(L)

@@ -84,7 +84,9 @@ def test_a_publish_ledger_naming_files_outside_the_store_is_refused(tmp_path, mo
     monkeypatch.setenv("DPR_WORK_DIR", str(tmp_path / "work"))
     out = RemoteOutput("memory://ledger-test/build")
     out.ledger_path.parent.mkdir(parents=True)
-    out.ledger_path.write_text(json.dumps({"files": {}, "sent": {}, "stale": ["../other-build/manifest.json"],
-                                           "done": False}))
-    with pytest.raises(OutputError, match=r"names '\.\./other-build/manifest\.json', not a path inside"):
-        out._ledger()
+    outside = "../other-build/manifest.json"
+    for key, value in (("files", {outside: "0" * 64}), ("sent", {outside: "0" * 64}), ("stale", [outside])):
+        ledger = {"files": {}, "sent": {}, "stale": [], "done": False, key: value}  # each is removed by a publish
+        out.ledger_path.write_text(json.dumps(ledger))
+        with pytest.raises(OutputError, match=r"names '\.\./other-build/manifest\.json', not a path inside"):
+            out._ledger()
