@@ -157,6 +157,19 @@ def prune_checkpoints(ckpts: Path, newest: int | None = 0, linked: tuple[str, ..
             shutil.rmtree(d)
 
 
+def saved_config(directory: Path) -> dict:
+    """A checkpoint's config.json (the run's options as saved with it); a missing or damaged one is one line."""
+    path = Path(directory) / "config.json"
+    try:
+        cfg = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: damaged checkpoint ({e}); resume from an earlier checkpoint (point "
+                         f"{Path(directory).parent / 'last'} at it) or start a new --out") from None
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{path}: damaged checkpoint (not a json object of options)")
+    return cfg
+
+
 def load_checkpoint(directory: Path, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None = None,
                     needs: tuple[str, ...] = ("step",)) -> dict:
     """Restore model, optimizer and RNG in place; returns state.json (a dict holding `needs`, integer step and
@@ -182,8 +195,12 @@ def load_checkpoint(directory: Path, model: torch.nn.Module, optimizer: torch.op
         raise bad("state.json", f"it holds no {', '.join(needs)}")
     if any(k in state and not isinstance(state[k], int) for k in ("step", "epoch")):
         raise bad("state.json", "its step or epoch is not a whole number")
-    if "cpu" not in files["rng"]:
-        raise bad("rng.safetensors", "no cpu generator state")
+    for key, kind in (("loader", dict), ("data", str), ("best", (dict, type(None)))):
+        if key in state and not isinstance(state[key], kind):
+            raise bad("state.json", f"its {key} is not what a run saves")
+    cpu = files["rng"].get("cpu")
+    if cpu is None or cpu.dtype != torch.uint8 or cpu.shape != torch.get_rng_state().shape:
+        raise bad("rng.safetensors", "no cpu generator state of this torch's size")
     try:
         model.load_state_dict(files["model"])
     except RuntimeError as e:

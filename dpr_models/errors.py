@@ -16,3 +16,17 @@ def check_finite_loss(value: float, where: str, last: Path) -> None:
         kept = f"{last} is intact" if last.exists() else "no checkpoint was saved"
         raise NonFinite(f"{where}: the train loss became {value}; stopped, {kept} (check the data for non-finite "
                         "values, or lower --lr)")
+
+
+def check_finite_weights(module, where: str, last: Path) -> None:
+    """Stop before saving weights that went NaN or infinite (a finite loss whose gradients overflowed leaves them
+    so after its update): the checkpoint `last` points at stays the one a --resume continues from."""
+    import torch
+
+    with torch.no_grad():
+        bad = [name for name, p in module.named_parameters() if not bool(torch.isfinite(p).all())]
+    if bad:
+        kept = f"{last} is intact" if last.exists() else "no checkpoint was saved"
+        more = f" and {len(bad) - 1} more" if len(bad) > 1 else ""
+        raise NonFinite(f"{where}: the weights became non-finite ({bad[0]}{more}); stopped before saving them, "
+                        f"{kept} (check the data for non-finite values, or lower --lr)")

@@ -23,7 +23,6 @@ Per batch (B pairs, resolution R, F = ceil(R / 32) cells a side, N = F * F):
 
 from __future__ import annotations
 
-import io
 import logging
 import multiprocessing
 import os
@@ -42,7 +41,7 @@ from .cells import ENCODER_STRIDE, feature_cells
 from .plan import ShardSpan
 from .pretrain import VIEW1, VIEW2, augment_view
 from .root import ShardRoot, check_complete, check_kind
-from .stream import MAKE_UP_PASSES, dist_info, iter_span
+from .stream import MAKE_UP_PASSES, dist_info, iter_span, resume_position
 
 log = logging.getLogger(__name__)
 MATCH_STRIDE = 4  # correspondences from every 4th pixel of frame a in x and y: ~19K points of a 640x480 frame
@@ -65,13 +64,9 @@ class PairPlan:
 
 
 def _index_rows(root: ShardRoot, split: str) -> list[dict]:
-    import pyarrow.parquet as pq
+    from ..shards.index import read_index
 
-    try:
-        with root.open("index.parquet") as f:
-            table = pq.read_table(io.BytesIO(f.read()))
-    except (OSError, ValueError) as e:
-        raise DprDataError(f"{root / 'index.parquet'}: missing or unreadable ({e})") from None
+    table = read_index(root.url)
     missing = [c for c in ("key", "split", "shard", "scene", "camera_to_world", "depth_mean_m") if c not in table.column_names]
     if missing:
         raise DprDataError(f"{root / 'index.parquet'}: has no {', '.join(missing)} column (frame pairs need each "
@@ -421,19 +416,14 @@ class PairLoader:
 
     def state_dict(self) -> dict:
         return {"epoch": self.epoch, "batches_done": self.batches_done, "seed": self.seed,
-                "batch_size": self.batch_size, "num_workers": self.num_workers, "world_size": self.world_size}
+                "batch_size": self.batch_size, "num_workers": self.num_workers, "world_size": self.world_size,
+                "left_out": sorted(self.left_out)}
 
     def load_state_dict(self, state: dict) -> None:
-        """As ShardLoader.load_state_dict: the seed must match; mid-epoch the batch size, worker count and world
-        size too."""
-        if state.get("seed", self.seed) != self.seed:
-            raise ValueError(f"loader state is for seed {state['seed']}, this loader has seed {self.seed}")
-        if int(state["batches_done"]):
-            for k in ("batch_size", "num_workers", "world_size"):
-                if k in state and state[k] != getattr(self, k):
-                    raise ValueError(f"loader state was taken mid-epoch with {k} {state[k]}, this loader has "
-                                     f"{getattr(self, k)}: resume with the same {k} (or from an epoch boundary)")
-        self.epoch, self.batches_done = int(state["epoch"]), int(state["batches_done"])
+        """As ShardLoader.load_state_dict: the seed must match; mid-epoch the batch size, worker count, world size
+        and the shards left out too."""
+        self.epoch, self.batches_done = resume_position(self, state, ("batch_size", "num_workers", "world_size",
+                                                                      "left_out"))
 
     def __iter__(self):
         workers = max(1, self.num_workers)

@@ -65,6 +65,28 @@ def iter_span(root: ShardRoot, span: ShardSpan) -> Iterator[tuple[str, dict[str,
                              f"{span.stop} (the shard was cut short or replaced)")
 
 
+def resume_position(loader, state: dict, mid_epoch: tuple[str, ...]) -> tuple[int, int]:
+    """(epoch, batches_done) of a loader's `state`, after checking it: the seed must be the loader's; mid-epoch so
+    must each of `mid_epoch` (a shard left out of the plan now but not then, or the reverse, would permute other
+    samples into the batches already seen). One ValueError line otherwise."""
+    if not (isinstance(state, dict) and all(isinstance(state.get(k), int) and state[k] >= 0
+                                            for k in ("epoch", "batches_done"))):
+        raise ValueError("loader state: not a loader's (it needs whole numbers epoch and batches_done)")
+    if state.get("seed", loader.seed) != loader.seed:
+        raise ValueError(f"loader state is for seed {state['seed']}, this loader has seed {loader.seed}")
+    if state["batches_done"]:
+        for k in mid_epoch:
+            now = sorted(getattr(loader, k)) if k == "left_out" else getattr(loader, k)
+            if k in state and state[k] != now:
+                if k == "left_out":
+                    raise ValueError(f"loader state was taken mid-epoch with the shards {state[k] or 'none'} left "
+                                     f"out (missing or cut), now {now or 'none'}: the epoch's plan would differ; "
+                                     "resume from an epoch boundary or restore the shards as they were")
+                raise ValueError(f"loader state was taken mid-epoch with {k} {state[k]}, this loader has "
+                                 f"{now}: resume with the same {k} (or from an epoch boundary)")
+    return state["epoch"], state["batches_done"]
+
+
 MAKE_UP_PASSES = 2  # extra passes over the rank's share a worker may read to make up for undecodable samples
 
 
@@ -283,17 +305,11 @@ class ShardLoader:
     def state_dict(self) -> dict:
         return {"epoch": self.epoch, "batches_done": self.batches_done, "seed": self.seed,
                 "batch_size": self.batch_size, "num_workers": self.num_workers, "world_size": self.world_size,
-                "mode": self.mode}
+                "mode": self.mode, "left_out": sorted(self.left_out)}
 
     def load_state_dict(self, state: dict) -> None:
         """Resume where `state` was taken. The seed must match; mid-epoch the batch size, worker count, world
-        size and mode must too (they decide which samples were already seen); at an epoch boundary they may
-        change."""
-        if state.get("seed", self.seed) != self.seed:
-            raise ValueError(f"loader state is for seed {state['seed']}, this loader has seed {self.seed}")
-        if int(state["batches_done"]):
-            for k in ("batch_size", "num_workers", "world_size", "mode"):
-                if k in state and state[k] != getattr(self, k):
-                    raise ValueError(f"loader state was taken mid-epoch with {k} {state[k]}, this loader has "
-                                     f"{getattr(self, k)}: resume with the same {k} (or from an epoch boundary)")
-        self.epoch, self.batches_done = int(state["epoch"]), int(state["batches_done"])
+        size, mode and the shards left out must too (they decide which samples were already seen); at an epoch
+        boundary they may change."""
+        self.epoch, self.batches_done = resume_position(self, state, ("batch_size", "num_workers", "world_size",
+                                                                      "mode", "left_out"))

@@ -196,7 +196,7 @@ def _collect(cfg: CollectDemosConfig, cap: int) -> Manifest:
                             f"{N} wanted (raise --max-attempts)")
     last = wins[-1]["attempt"]
     considered = [done[k] for k in range(last + 1)]
-    staged = [StagedTrajectory(**r["staged"]) for r in wins]
+    staged = [StagedTrajectory(**r["staged"]).beside(staging) for r in wins]
     from .rollout import ROBOT
 
     manifest = Manifest(

@@ -15,6 +15,7 @@ is written:
 
 from __future__ import annotations
 
+import logging
 from collections import Counter
 from dataclasses import dataclass
 from functools import lru_cache
@@ -25,6 +26,8 @@ import numpy as np
 
 from ..errors import SourceError
 from .observations import ARM_JOINTS
+
+log = logging.getLogger(__name__)
 
 CAMERA_MODES = ("rgb", "depth", "sensor_data", "segmentation", "albedo", "normal")
 
@@ -167,6 +170,8 @@ def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, 
     layout = sim_layout(task, control_mode, robot if isinstance(robot, str) else None, seed, seeds) if simulator else None
     who = f"{task}'s {robot or 'default robot'}"
     if layout is None:
+        log.warning("%s: episode seeds not checked against the h5's first states (%s)", path,
+                    "no simulator check asked for" if not simulator else f"this ManiSkill cannot make {task}")
         qpos = first["obs/agent/qpos"].shape if observed and "agent/qpos" in first["obs"] else None
         expected = action_dim_from_name(control_mode, qpos[1]) if qpos and len(qpos) == 2 else None
         if expected is not None and expected != dim:
@@ -184,6 +189,9 @@ def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, 
                 raise SourceError(f"{js}: says env {task} ({who}), whose {kind} are {sorted(names)}, but "
                                   f"{path}:traj_{first_id} records {sorted(got)}")
         _check_seeds(h5, episodes, layout, path)  # the right env: now each episode's start
+        _check_replay(h5, episodes[0], task, control_mode, robot if isinstance(robot, str) else None, path)
+    else:
+        log.warning("%s: episode seeds not checked (it records no env_states to check them against)", path)
     if observed:
         for part in ("agent", "extra"):
             if part not in first["obs"]:
@@ -198,6 +206,53 @@ def check_file(h5: h5py.File, env_info: dict, episodes: list[dict], path: Path, 
                 if _width(d.shape) != sim[name]:
                     raise SourceError(f"{js}: says env {task} ({who}), whose obs/{part}/{name} is {sim[name]} wide, "
                                       f"but {path}:traj_{first_id} has width {_width(d.shape)}")
+
+
+REPLAY_STEPS = 5
+# Measured on ManiSkill's PickCube-v1 pd_ee_delta_pose replay: its own mode reproduces the recorded states to 2e-6
+# over 8 steps; pd_ee_target_delta_pose, of the same width, is 5e-3 off at step 3 and 0.17 at step 8; pd_ee_pose 12.
+REPLAY_ATOL = 1e-3
+
+
+def _check_replay(h5: h5py.File, ep: dict, task: str, control_mode: str, robot: str | None, path: Path) -> None:
+    """The first episode's first REPLAY_STEPS actions, stepped from its seed's reset under the json's control mode,
+    give its recorded env states: a json naming another mode of the same action width (pd_ee_target_delta_pose for
+    pd_ee_delta_pose) would convert every action under the wrong name. About 0.5 s a file (one env made)."""
+    from .runtime import make_env
+
+    seed = episode_seed(ep)
+    g = h5[f"traj_{ep['episode_id']}"]
+    states, actions = g.get("env_states"), g.get("actions")
+    if seed is None or not isinstance(states, h5py.Group) or not isinstance(actions, h5py.Dataset):
+        return
+    recorded = {f"{kind}/{name}": states[kind][name] for kind in ("actors", "articulations") if kind in states
+                for name in states[kind] if isinstance(states[kind][name], h5py.Dataset)}
+    n = min(REPLAY_STEPS, len(actions), *(len(d) - 1 for d in recorded.values()))
+    if n < 1:
+        return
+    kw = dict(obs_mode="state_dict", control_mode=control_mode)
+    if robot:
+        kw["robot_uids"] = robot
+    env = make_env(task, **kw)
+    try:
+        env.reset(seed=seed)
+        for t in range(n):
+            env.step(np.asarray(actions[t], np.float32))
+            now = env.unwrapped.get_state_dict()
+            for name, d in recorded.items():
+                kind, actor = name.split("/", 1)
+                if actor not in now.get(kind, {}):
+                    continue
+                got = np.asarray(now[kind][actor], np.float64).reshape(-1)
+                want = np.asarray(d[t + 1], np.float64).reshape(-1)
+                err = float(np.abs(got - want).max()) if got.shape == want.shape else float("inf")
+                if not err <= REPLAY_ATOL:
+                    raise SourceError(f"{path.with_suffix('.json')}: says control mode {control_mode}, but "
+                                      f"{path}:traj_{ep['episode_id']}'s actions replayed under it do not give its "
+                                      f"recorded states ({name} is {err:.2g} off after step {t + 1}; is it another "
+                                      "control mode of the same action width?)")
+    finally:
+        env.close()
 
 
 SEED_ATOL = 1e-5  # a reset from the recorded seed gives the recorded first state exactly on the CPU (measured: 0)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -49,7 +49,14 @@ class StagedTrajectory:
     layout: dict  # proprio_groups, cameras, action_dim, action_space (low/high, when known)
 
     def to_json(self) -> dict:
-        return asdict(self)
+        """The record as staged: its files by name, beside the record (found by `beside` from any working
+        directory, never outside the staging folder)."""
+        return {**asdict(self), "tar": Path(self.tar).name, "arrays": Path(self.arrays).name}
+
+    def beside(self, staging: Path) -> StagedTrajectory:
+        """This record with its files in `staging` (a record of an older build may hold a path: only its name
+        counts)."""
+        return replace(self, tar=str(staging / Path(self.tar).name), arrays=str(staging / Path(self.arrays).name))
 
 
 def clear_task_output(out: Path) -> None:
@@ -118,10 +125,14 @@ def save_arrays(path: Path, proprio: np.ndarray, actions: np.ndarray) -> None:
 
 
 def load_staged(path: Path) -> StagedTrajectory | None:
+    """The record at `path` with its files, which lie beside it (a record names them relative to itself, so a rerun
+    from another working directory finds them; one of an older build may hold a path: only its name counts). None:
+    no whole record, or one whose files are gone (the trajectory is staged again)."""
     try:
-        return StagedTrajectory(**json.loads(path.read_text()))
+        st = StagedTrajectory(**json.loads(path.read_text())).beside(path.parent)
     except (OSError, ValueError, TypeError):
         return None
+    return st if Path(st.tar).is_file() and Path(st.arrays).is_file() else None
 
 
 def stage_trajectory(traj, trajectory_id: int, staging: Path, name: str, action_space=None) -> StagedTrajectory:

@@ -36,4 +36,4 @@ def read_index(out: str | os.PathLike) -> pa.Table:
     except FileNotFoundError:
         raise ShardError(f"{path}: missing") from None
     except (OSError, pa.ArrowInvalid) as e:
-        raise ShardError(f"{path}: not a readable parquet file: {e}") from None
+        raise ShardError(f"{path}: not a readable parquet file: {' '.join(str(e).split())}") from None

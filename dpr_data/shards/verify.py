@@ -64,6 +64,7 @@ def verify(out: str | os.PathLike, progress: bool = False) -> VerifyReport:
     if not manifest.complete:
         report.problems.append(f"{out}: the build is not complete (rerun it to finish)")
     index_keys = None
+    index_order: dict[str, list[str]] = {}  # ScanNet: shard -> its keys in index order (a frame's position in it)
     frame_rows: dict[tuple[str, str], dict] = {}  # ScanNet: (shard, key) -> its index row
     traj_rows: dict[int, dict] = {}  # demos: trajectory -> its index row
     seen_trajs: dict[int, dict] = {}  # demos: what the shards' json say of each trajectory
@@ -73,6 +74,8 @@ def verify(out: str | os.PathLike, progress: bool = False) -> VerifyReport:
             index_keys = Counter(zip(index["shard"].to_pylist(), index["key"].to_pylist()))
             counts = Counter(index["split"].to_pylist())
             frame_rows = {(r["shard"], r["key"]): r for r in index.to_pylist()}
+            for shard_path, key in zip(index["shard"].to_pylist(), index["key"].to_pylist()):
+                index_order.setdefault(shard_path, []).append(key)
         else:  # one row per trajectory (demos): its length in steps
             counts = Counter()
             for split, n in zip(index["split"].to_pylist(), index["length"].to_pylist()):
@@ -93,10 +96,11 @@ def verify(out: str | os.PathLike, progress: bool = False) -> VerifyReport:
             continue
         if sha256_file(path) != shard.sha256:
             report.problems.append(f"{path}: sha256 differs from the manifest's")
-        n = 0
+        n, keys = 0, []
         try:
             for key, members in iter_tar_samples(path):
                 n += 1
+                keys.append(key)
                 decoded: dict = {}
                 report.problems.extend(f"{path}: {p}" for p in _check_sample(key, members, decoded))
                 if index_keys is not None and index_keys[(shard.path, key)] != 1:
@@ -109,6 +113,12 @@ def verify(out: str | os.PathLike, progress: bool = False) -> VerifyReport:
         except (tarfile.TarError, ValueError, OSError) as e:
             report.problems.append(f"{path}: not a readable tar after {n} samples: {e}")
         report.samples += n
+        listed = index_order.get(shard.path, [])
+        if index_keys is not None and sorted(listed) == sorted(keys) and listed != keys:
+            first = next(i for i, (a, b) in enumerate(zip(listed, keys)) if a != b)
+            report.problems.append(f"{out}/index.parquet: lists {path}'s samples in another order than the shard "
+                                   f"holds them (row {first} of the shard's rows is {listed[first]}, sample {first} "
+                                   f"is {keys[first]}; frame pairs read each frame at its position)")
         if n != shard.num_samples:
             report.problems.append(f"{path}: {n} samples, manifest says {shard.num_samples}")
         if sum(s.num_samples for s in manifest.splits[split].shards) != manifest.splits[split].num_samples:

@@ -170,11 +170,11 @@ def check_acts_on(checkpoint: Path, cfg: dict, demos: str | os.PathLike) -> None
     """One line unless `demos` describe the env and observations the policy was trained on (its own demos' manifest,
     kept in the run): another task, control mode, robot, proprio groups, cameras or image size would run and score
     a meaningless 0%."""
+    from ..checkpoint import run_folder
     from .expert import dataset_of
 
-    own = dataset_of(Path(checkpoint), cfg)
-    if Path(own).resolve() == Path(demos).resolve():
-        return
+    kept = run_folder(Path(checkpoint)) / "dataset"  # the manifest as trained on: a --demos rebuilt since differs
+    own = kept if (kept / "manifest.json").exists() else dataset_of(Path(checkpoint), cfg)
     a, b = (ShardRoot(p).manifest().model_extra or {} for p in (own, demos))
     diffs = [f"{k} {b.get(k)!r}, the policy's {a.get(k)!r}" for k in ACTS_ON if a.get(k) != b.get(k)]
     if diffs:

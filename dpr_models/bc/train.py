@@ -34,10 +34,11 @@ from ..checkpoint import (
     refuse_other_run,
     resume_mismatch,
     save_checkpoint,
+    saved_config,
     write_json_atomic,
 )
 from ..devices import bf16_autocast, resolve_device, to_device
-from ..errors import check_finite_loss
+from ..errors import check_finite_loss, check_finite_weights
 from ..optim.schedules import cosine_lr
 from ..policy.policy import BCPolicy, build_policy
 from .config import RESUMABLE, BCConfig
@@ -91,7 +92,7 @@ def train(cfg: BCConfig) -> dict:
     if cfg.resume:
         if not (ckpts / "last").exists():
             raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
-        saved = json.loads((ckpts / "last" / "config.json").read_text())
+        saved = saved_config(ckpts / "last")
         saved.setdefault("random_shift", 0)  # a run from before the option trained on unshifted images
         changed = resume_mismatch(saved, config, RESUMABLE, paths=("demos",))
         if changed:
@@ -166,6 +167,7 @@ def train(cfg: BCConfig) -> dict:
                "samples_per_s": seen / (time.perf_counter() - t),
                "val_loss": validation_loss(policy, val, device, autocast)}
         name = f"{epoch:05d}"
+        check_finite_weights(policy, f"{out}: epoch {epoch}", ckpts / "last")
         # `last` moves to this epoch only once its evaluation, state and metrics are written: a run killed
         # anywhere before that redoes the whole epoch (deterministically) on --resume
         save_checkpoint(ckpts / name, policy, policy.encoder, optimizer, {**config, "epoch": epoch},

@@ -20,9 +20,9 @@ from tqdm import tqdm
 
 from dpr_data.loaders import FinishViews, ShardRoot, fingerprint, pair_loader, pretrain_loader
 
-from ..checkpoint import load_checkpoint, prune_checkpoints, refuse_other_run, save_checkpoint
+from ..checkpoint import load_checkpoint, prune_checkpoints, refuse_other_run, save_checkpoint, saved_config
 from ..devices import bf16_autocast, resolve_device
-from ..errors import check_finite_loss
+from ..errors import check_finite_loss, check_finite_weights
 from ..global_bn import convert_to_global_bn
 from ..optim.lars import LARS
 from ..optim.schedules import cosine_lr, momentum
@@ -72,7 +72,7 @@ def train(cfg: PretrainConfig) -> dict:
     if cfg.resume:
         if not (ckpts / "last").exists():
             raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
-        saved = json.loads((ckpts / "last" / "config.json").read_text())
+        saved = saved_config(ckpts / "last")
         changed = cfg.resume_mismatch(saved)
         if changed:
             raise ValueError(f"{out}: --resume with other options than the run's: {'; '.join(changed)}")
@@ -82,7 +82,10 @@ def train(cfg: PretrainConfig) -> dict:
                              f"began on (its shards' fingerprint {data[:12]}, the run's {state['data'][:12]}); start a "
                              "new --out (or restore the data)")
         step = state["step"]
-        loader.load_state_dict(state["loader"])
+        try:
+            loader.load_state_dict(state["loader"])
+        except ValueError as e:
+            raise ValueError(f"{ckpts / 'last' / 'state.json'}: {e}") from None
     elif (ckpts / "last").exists():
         raise ValueError(f"{out}: holds checkpoints; pass --resume to continue or choose another --out")
     if rank == 0:
@@ -133,6 +136,7 @@ def train(cfg: PretrainConfig) -> dict:
                 bar.set_postfix(loss=f"{row['loss']:.3f}", res=row["resolution"])
                 if step % cfg.checkpoint_every == 0 or step == last_stop:
                     metrics_file.flush()
+                    check_finite_weights(model, f"{out}: step {step}", ckpts / "last")
                     save_checkpoint(ckpts / f"{step:08d}", model, model.encoder, optimizer, cfg.to_json(),
                                     {"step": step, "loader": loader.state_dict(), "data": data})
                     prune_checkpoints(ckpts, cfg.keep_checkpoints or None)  # 0: keep all

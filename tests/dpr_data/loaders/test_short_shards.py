@@ -177,3 +177,25 @@ def test_a_store_that_gives_no_sizes_is_read_and_a_cut_is_still_found(frames, tm
     L = pretrain_loader(f"sizeless://{out}", "train", batch_size=1, resolution=32, seed=0, shuffle=False)
     keys = [k for b in L for k in b["key"]]
     assert L.left_out == [] and L.errors == rec["num_samples"] - left and len(keys) == len(L)
+
+
+def test_a_mid_epoch_resume_over_other_left_out_shards_is_refused(frames, tmp_path):
+    """The plan of an epoch permutes the shards that are read: a shard lost (or restored) since the state was taken
+    would put other samples in the batches already seen."""
+    from dpr_data.loaders import pretrain_loader
+
+    out = copy(frames, tmp_path / "s")
+    L = pretrain_loader(out, "train", batch_size=1, resolution=32, seed=0)
+    it = iter(L)
+    next(it), next(it)
+    state = L.state_dict()
+    assert state["batches_done"] == 2 and state["left_out"] == []
+    rec = shard_records(out)[1]
+    (out / rec["path"]).unlink()
+    again = pretrain_loader(out, "train", batch_size=1, resolution=32, seed=0)
+    with pytest.raises(ValueError, match=r"mid-epoch with the shards none left out \(missing or cut\), now "
+                                         rf"\['{rec['path']}'\]"):
+        again.load_state_dict(state)
+    again.load_state_dict({**state, "batches_done": 0, "epoch": 1})  # at an epoch boundary: a new plan is fine
+    with pytest.raises(ValueError, match="not a loader's"):
+        again.load_state_dict({"epoch": "1"})

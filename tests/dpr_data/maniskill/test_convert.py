@@ -227,6 +227,11 @@ def _kw(js, **kw):
     (MS3, lambda p: _edit_json(p, lambda js: (_kw(js, control_mode="pd_joint_pos"),
                                              [e.update(control_mode="pd_joint_pos") for e in js["episodes"]])),
      r"control mode pd_joint_pos, whose actions are 8-D for PickCube-v1's default robot, but .* has 7-D actions"),
+    # a control mode of the same width (7-D): only a replay of the actions tells them apart
+    (MS3, lambda p: _edit_json(p, lambda js: (_kw(js, control_mode="pd_ee_target_delta_pose"),
+                                             [e.update(control_mode="pd_ee_target_delta_pose") for e in js["episodes"]])),
+     r"says control mode pd_ee_target_delta_pose, but .*traj_0's actions replayed under it do not give its recorded "
+     r"states \(.* off after step \d; is it another control mode of the same action width\?\)"),
     (MS2, lambda p: _edit_json(p, lambda js: _kw(js, control_mode="pd_ee_delta_pos")),
      r"control mode pd_ee_delta_pos, whose actions are 4-D for a 9-joint Panda, but .* has 7-D actions"),
     (MS3, lambda p: _edit_json(p, lambda js: js["episodes"][3].update(elapsed_steps=60)),

@@ -73,6 +73,22 @@ def test_index_rows_that_disagree_with_their_samples_are_named(shards_skip2, tmp
     assert says in err and err.count("dpr-data: error:") >= 2, err  # both rows of the swap are named
 
 
+def test_whole_index_rows_in_another_order_than_their_shard_are_named(shards_skip2, tmp_path, capsys):
+    """Rows swapped whole (keys too) agree with their samples one by one, but the pair loader takes a frame's
+    position in its shard from the index's order."""
+    out = shutil.copytree(shards_skip2, tmp_path / "s")
+
+    def swap_first_two_of_a_shard(rows):
+        shard = rows[0]["shard"]
+        i, j = [k for k, r in enumerate(rows) if r["shard"] == shard][:2]
+        rows[i], rows[j] = rows[j], rows[i]
+
+    _rewrite_index(out, swap_first_two_of_a_shard)
+    assert main(["verify", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "samples in another order than the shard holds them (row 0 of the shard's rows is" in err, err
+
+
 def test_demo_index_rows_that_disagree_with_their_steps_are_named(ms3_demos, tmp_path, capsys):
     out = shutil.copytree(ms3_demos, tmp_path / "d")
     assert main(["verify", str(out)]) == 0

@@ -129,6 +129,19 @@ def test_eval_refuses_demos_of_another_task_or_observation_layout(run, demos, tm
                             None, False)
 
 
+def test_eval_on_its_own_demos_path_rebuilt_since_training_is_refused(demos, tmp_path):
+    """The same --demos path, rebuilt with other cameras after training: compared with the manifest the run kept."""
+    shutil.copytree(demos, tmp_path / "demos")
+    assert main(["bc", "--demos", str(tmp_path / "demos"), "--out", str(tmp_path / "r"), *FAST, "--eval-every", "0",
+                 "--epochs", "1"]) == 0
+    m = json.loads((tmp_path / "demos" / "manifest.json").read_text())
+    m["cameras"] = ["hand_camera"]
+    (tmp_path / "demos" / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(DprDataError, match=re.escape("not demos this policy can act on (cameras ")):
+        evaluate_checkpoint(tmp_path / "r" / "checkpoints" / "last", tmp_path / "demos",
+                            EvalOptions(episodes=1, max_episode_steps=2), "cpu", None, False)
+
+
 def test_resume_over_demos_rebuilt_under_the_run_is_refused(demos, tmp_path, capsys):
     shutil.copytree(demos, tmp_path / "demos")
     args = ["bc", "--demos", str(tmp_path / "demos"), "--out", str(tmp_path / "r"), *FAST, "--eval-every", "0"]

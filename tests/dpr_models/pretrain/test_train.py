@@ -200,6 +200,12 @@ def test_resume_over_data_rebuilt_under_the_run_is_refused(shards, tmp_path):
     assert [int(r["step"]) for r in metrics(run)] == [1, 2, 3]
 
 
+def _save_rng(d, cpu):
+    from safetensors.torch import save_file
+
+    save_file({"cpu": cpu}, str(d / "rng.safetensors"))
+
+
 @pytest.mark.parametrize("damage,says", [
     (lambda d: (d / "optimizer.safetensors").write_bytes((d / "optimizer.safetensors").read_bytes()[:100]),
      "optimizer.safetensors: damaged checkpoint"),
@@ -207,6 +213,12 @@ def test_resume_over_data_rebuilt_under_the_run_is_refused(shards, tmp_path):
     (lambda d: (d / "state.json").write_text("[1, 2]"), "state.json: damaged checkpoint (it holds no step, loader)"),
     (lambda d: (d / "state.json").write_text('{"step": "2", "loader": {}}'), "its step or epoch is not a whole number"),
     (lambda d: (d / "state.json").write_text('{"step": 2'), "state.json: damaged checkpoint"),
+    (lambda d: (d / "state.json").write_text('{"step": 2, "loader": {}}'),
+     "state.json: loader state: not a loader's"),
+    (lambda d: (d / "state.json").write_text('{"step": 2, "loader": {"epoch": 0, "batches_done": 2}, "data": null}'),
+     "state.json: damaged checkpoint (its data is not what a run saves)"),
+    (lambda d: (d / "config.json").write_text('{"method": "dp'), "config.json: damaged checkpoint"),
+    (lambda d: _save_rng(d, torch.zeros(7, dtype=torch.uint8)), "rng.safetensors: damaged checkpoint"),
 ])
 def test_resume_from_a_damaged_checkpoint_is_one_line_naming_the_file(shards, tmp_path, capsys, damage, says):
     from dpr_models.cli import main
