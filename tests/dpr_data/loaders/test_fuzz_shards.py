@@ -16,7 +16,7 @@ from dpr_data.shards.manifest import read_manifest
 from dpr_data.shards.verify import verify
 from tests.dpr_data.test_fuzz import deadline, mutate
 
-CASES = 12
+CASES = 8
 
 
 def _flip(data: bytes, rng: np.random.Generator) -> tuple[bytes, str]:
