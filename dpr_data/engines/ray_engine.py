@@ -177,17 +177,63 @@ def ray_session(workers: int, address: str | None) -> Iterator:
         _check_answers(address)
     # no address: a new local Ray ("local"; None would join one that `ray start` left running)
     kw = {} if address else {"num_cpus": workers or len(os.sched_getaffinity(0))}
+    before = {p.pid for p in _descendants()}
+
+    def shutdown() -> None:
+        started = [p for p in _descendants() if p.pid not in before] if not address else []
+        ray.shutdown()
+        _end(started)
+
     try:
         with _fd2_muted():  # Ray's C++ client logs each retry of an address that is not a Ray head to fd 2
             ray.init(address=address or "local", include_dashboard=False, logging_level=logging.WARNING,
                      log_to_driver=False, **kw)
     except (ConnectionError, RuntimeError, ValueError) as e:
+        shutdown()
         raise EngineError(f"Ray at {address or 'a local instance'}: cannot start or connect "
                           f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    except BaseException:  # a Ctrl-C while the local Ray starts: what it started so far goes with it
+        shutdown()
+        raise
     try:
         yield ray
     finally:
-        ray.shutdown()
+        shutdown()
+
+
+def _descendants() -> list:
+    """This process's descendants that are Ray's (GCS, raylet, its agents and workers)."""
+    import psutil
+
+    out = []
+    try:
+        children = psutil.Process().children(recursive=True)
+    except psutil.Error:
+        return out
+    for p in children:
+        try:
+            cmd = " ".join(p.cmdline())
+        except psutil.Error:
+            continue
+        if "ray::" in cmd or "raylet" in cmd or "gcs_server" in cmd or f"{os.sep}ray{os.sep}" in cmd:
+            out.append(p)
+    return out
+
+
+def _end(processes: list) -> None:
+    """End what the local Ray started that ray.shutdown() left running: interrupted while it started, its
+    dashboard and runtime-env agents outlive the raylet by about a minute (measured), then go on their own.
+    SIGTERM first (Ray's processes clean up on it), SIGKILL a second later."""
+    import psutil
+
+    _, alive = psutil.wait_procs(processes, timeout=0.2)
+    for signal_them in ("terminate", "kill"):
+        for p in alive:
+            try:
+                getattr(p, signal_them)()
+            except psutil.Error:
+                pass
+        _, alive = psutil.wait_procs(alive, timeout=1.0)
 
 
 @contextmanager

@@ -180,3 +180,29 @@ def test_an_address_that_answers_but_is_not_a_ray_head_is_one_line_at_once(ray_l
     finally:
         web.shutdown()
         silent.close()
+
+
+@pytest.mark.parametrize("after_s", [2.0, 4.0])
+def test_ctrl_c_while_the_command_starts_its_own_ray_is_one_line_at_once_and_a_rerun_resumes(sample_source, tmp_path,
+                                                                                              after_s):
+    """A terminal's Ctrl-C (SIGINT to the whole group) while the command's local Ray is starting (raylet, GCS) or
+    its first tasks run: exit 130 with one line within seconds, no Ray process of the run left alive (its agents
+    outlived an interrupted start by a minute), and the rerun builds the same bytes as an uninterrupted local build."""
+    from tests.conftest import ctrl_c, interruptible
+
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    cmd = [sys.executable, "-m", "dpr_data.cli", "build-scannet", str(sample_source), str(tmp_path / "out"),
+           "--engine", "ray", "--workers", "2", "--frame-skip", "2", "--no-progress"]
+    proc = interruptible(cmd, env=env)
+    time.sleep(after_s)
+    started = psutil.Process(proc.pid).children(recursive=True)  # GCS, raylet, workers: some in their own groups
+    code, err, alive = ctrl_c(proc, deadline_s=30)  # measured: 0.2-4 s
+    alive += [p.pid for p in started if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+    assert not alive
+    if code != 0:  # it may have finished first on a fast machine
+        assert code == 130 and err[-1] == "dpr-data: error: interrupted; rerun the same command to resume", err
+        assert not any("Traceback" in line for line in err)
+    subprocess.run(cmd, check=True, capture_output=True, env=env, timeout=600)
+    ref = build_scannet(BuildScanNetConfig(source=sample_source, out=tmp_path / "local", frame_skip=2, workers=1,
+                                           progress=False))
+    assert ref.ok and tree_bytes(tmp_path / "out") == tree_bytes(tmp_path / "local")
