@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 DEMO    ?= demo_out
 
-.PHONY: setup test test-slow demo bench clean
+.PHONY: setup test test-fast test-slow demo bench clean
 
 setup: $(STAMP)
 
@@ -26,6 +26,12 @@ test: $(STAMP)
 	$(BIN)/ruff check dpr_data dpr_models pipelines tests
 	@# -n auto: one pytest worker per core, each test file whole on one (tests/conftest.py groups them)
 	$(BIN)/python -m pytest -q -rs --durations=15 -n auto --dist loadgroup   # -rs: say why anything was skipped
+
+# The edit loop: no simulator, no Ray, no S3 server, no whole pipeline (tests/conftest.py puts each test in its tiers)
+test-fast: $(STAMP)
+	$(BIN)/ruff check dpr_data dpr_models pipelines tests
+	DPR_TEST_TIER=fast $(BIN)/python -m pytest -q -rs --durations=10 -n auto --dist loadgroup \
+	  -m 'not slow and not sim and not render and not ray and not s3 and not e2e'
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow

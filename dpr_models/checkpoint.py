@@ -19,6 +19,8 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
+from dpr_data import faults
+
 
 def resume_mismatch(saved: dict, now: dict, resumable: tuple[str, ...] = (), paths: tuple[str, ...] = ()) -> list[str]:
     """The options of `now` that differ from a run's saved config.json, as `--flag NOW (the run has SAVED)`:
@@ -115,6 +117,8 @@ def link(parent: Path, name: str, target: str) -> None:
     tmp_link.unlink(missing_ok=True)
     tmp_link.symlink_to(target)
     os.replace(tmp_link, parent / name)
+    if name == "last":
+        faults.point("checkpoint")
 
 
 def save_checkpoint(directory: Path, model: torch.nn.Module, encoder: torch.nn.Module, optimizer: torch.optim.Optimizer,

@@ -37,11 +37,61 @@ SAMPLE_SCENES = {"scene0000_00": "train", "scene0011_00": "val"}
 SAMPLE_FRAMES = 22  # frame 20 has lost tracking (see dpr_data/scannet/sample.py)
 
 
+# The tiers (markers, registered in pyproject.toml). `make test-fast` runs what has none of them (no simulator, no
+# Ray, no S3 server, no whole pipeline); `make test` all but `slow`. A test is put in a tier by the fixtures it
+# uses (their whole closure) or by its module (SIM_MODULES: modules that make envs themselves); under
+# DPR_TEST_TIER=fast, importing the simulator or Ray in this process fails the test, so a missing mark shows.
+SIM_FIXTURES = {"ms3_demos", "ms2_demos", "ms3_plan_demos", "pickcube"}
+RENDER_FIXTURES = {"pickcube", "ms3_plan_demos"}  # they render cameras (the others convert recorded pixels)
+LOCAL_FIXTURES = {  # module-local fixtures that convert or collect demos: {module: {fixture: tiers}}
+    "tests/dpr_data/loaders/test_short_shards.py": {"demos": ("sim",)},
+    "tests/dpr_data/loaders/test_bc.py": {"rgbd_dir": ("sim",)},
+}
+PARAMS = {("carded", "demos"): ("sim",)}  # a fixture parameter that asks for a sim fixture by name
+BY_NODE = {  # nodeid prefixes (a module, or one test) whose tests make envs or use Ray themselves
+    "tests/dpr_data/maniskill/test_collect.py": ("sim", "render"),
+    "tests/dpr_data/maniskill/test_convert.py": ("sim", "render"),
+    "tests/dpr_data/maniskill/test_runtime.py": ("sim",),
+    "tests/dpr_data/loaders/test_online.py": ("sim", "render"),
+    "tests/dpr_data/test_fuzz.py::test_trajectory_converter_fuzz": ("sim",),
+    "tests/dpr_data/shards/test_paths_inside.py::test_a_manifest_path_outside_the_build_is_refused_by_every_command":
+        ("ray",),
+    "tests/dpr_models/bc/test_train.py": ("sim", "render"),
+    "tests/dpr_models/bc/test_expert.py": ("sim", "render"),
+    "tests/dpr_models/bc/test_shipped.py": ("sim", "render"),
+    "tests/dpr_models/rl/test_expert.py": ("sim",),
+    "tests/dpr_models/rl/test_networks.py": ("sim",),
+    "tests/dpr_models/rl/test_shipped.py": ("sim",),
+    "tests/dpr_models/rl/test_train.py": ("sim",),
+    "tests/dpr_models/rl/test_demo_start_probe.py": ("sim",),
+    "tests/pipelines/test_expert_stages.py": ("sim",),
+}
+TIERS = ("sim", "render", "ray", "s3", "e2e")
+
+
+def tiers_of(item) -> set[str]:
+    path = item.nodeid.split("::")[0]
+    used = set(item.fixturenames)
+    tiers = {t for prefix, ts in BY_NODE.items() if item.nodeid.startswith(prefix) for t in ts}
+    tiers |= {t for name, ts in LOCAL_FIXTURES.get(path, {}).items() if name in used for t in ts}
+    params = getattr(getattr(item, "callspec", None), "params", {})
+    tiers |= {t for (name, value), ts in PARAMS.items() if params.get(name) == value for t in ts}
+    tiers |= {"sim"} if used & SIM_FIXTURES else set()
+    tiers |= {"render"} if used & RENDER_FIXTURES else set()
+    tiers |= {"ray"} if "ray_local" in used or Path(path).stem.startswith("test_ray") else set()
+    tiers |= {"s3"} if "s3_server" in used else set()
+    tiers |= {"e2e"} if path.startswith("tests/e2e/") else set()
+    return tiers
+
+
 @pytest.hookimpl(tryfirst=True)  # before xdist's own hook reads the groups (xdist < 3.9 reads them there)
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist (`make test`: --dist loadgroup) each file's tests run on one worker, as --dist loadfile
-    would place them, so its module fixtures are built once; the files that use the session's local Ray share one
-    worker, so no two Rays start at once on the machine."""
+    """Each test gets its tiers' markers. Under pytest-xdist (`make test`: --dist loadgroup) each file's tests run
+    on one worker, as --dist loadfile would place them, so its module fixtures are built once; the files that use
+    the session's local Ray share one worker, so no two Rays start at once on the machine."""
+    for item in items:
+        for tier in sorted(tiers_of(item)):
+            item.add_marker(getattr(pytest.mark, tier))
     if not config.pluginmanager.hasplugin("xdist"):
         return
     for item in items:
@@ -284,3 +334,20 @@ def keep_sizes_in_manifest(out: Path) -> None:
             s["num_bytes"] = (out / s["path"]).stat().st_size
     (out / "manifest.json").write_text(json.dumps(m))
 
+
+
+class _FastTierGuard:
+    """Under DPR_TEST_TIER=fast: an import of the simulator or Ray in this process is an error naming the tier
+    the test lacks (a test that needs them belongs to `sim` or `ray`)."""
+
+    BLOCKED = {"mani_skill": "sim", "sapien": "sim", "ray": "ray"}
+
+    def find_spec(self, name, path=None, target=None):
+        tier = self.BLOCKED.get(name.split(".")[0])
+        if tier is not None:
+            raise RuntimeError(f"{name} imported by a test of the fast tier: mark it {tier} (tests/conftest.py)")
+        return None
+
+
+if os.environ.get("DPR_TEST_TIER") == "fast":
+    sys.meta_path.insert(0, _FastTierGuard())

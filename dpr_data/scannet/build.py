@@ -29,6 +29,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from tqdm import tqdm
 
+from .. import faults
 from ..engines import UnitLost, engine_session, run_units, task_pool
 from ..errors import DprDataError, OutputError, ShardError, SourceError
 from ..shards.index import read_index, write_index
@@ -342,6 +343,7 @@ def _build(cfg: BuildScanNetConfig) -> BuildReport:
             results[(r.scene_id, r.chunk)] = r
             bar.update(r.num_frames)
             advance()
+            faults.point("unit")
         advance()
 
     old_index = read_index(out) if kept else None

@@ -1,6 +1,7 @@
 """Fuzzing the readers of files we did not write: random byte flips and truncations of a .sens scan and of
 ManiSkill's trajectory files (.h5 and .json). Each case must give a result or one clean error (a DprDataError,
-one line), never another exception, a hang, or a line printed by a C library. Fixed seeds; under a minute."""
+one line), never another exception, a hang, or a line printed by a C library. Fixed seeds; the trajectory files'
+48 cases in `make test` (about 20 s), 160 in `make test-slow`."""
 
 from __future__ import annotations
 
@@ -104,7 +105,8 @@ def test_sens_reader_fuzz(small_sens, tmp_path, capfd):
     assert cases >= 250
 
 
-def test_trajectory_converter_fuzz(tmp_path, capfd):
+@pytest.mark.parametrize("cases", [48, pytest.param(160, marks=pytest.mark.slow)])  # about 0.4 s a case
+def test_trajectory_converter_fuzz(tmp_path, capfd, cases):
     if not MS3.exists():
         pytest.skip(f"fixture missing: {MS3}")
     from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
@@ -113,7 +115,7 @@ def test_trajectory_converter_fuzz(tmp_path, capfd):
     h5, js = MS3.read_bytes(), MS3.with_suffix(".json").read_bytes()
     src = tmp_path / "case.h5"
     results = {"ok": 0, "error": 0}
-    for k in range(160):
+    for k in range(cases):
         mutate_json = k % 2 == 1
         bad, how = mutate(js if mutate_json else h5, rng)
         src.write_bytes(h5 if mutate_json else bad)
@@ -130,4 +132,4 @@ def test_trajectory_converter_fuzz(tmp_path, capfd):
                 results["error"] += 1
     out_, err = capfd.readouterr()
     assert out_ == "" and err == "", f"printed during the fuzz: {(out_ + err)[:300]!r}"
-    assert results["error"] > 20 and sum(results.values()) == 160, results
+    assert results["error"] > cases // 8 and sum(results.values()) == cases, results

@@ -129,18 +129,24 @@ def test_rerun_is_up_to_date_and_repairs_a_damaged_shard(sample_source, tmp_path
     assert tree_bytes(out) == before
 
 
+def kill_after_a_chunk(cmd: list[str]) -> None:
+    """Run `cmd`, SIGKILLed right after its first scene chunk is staged (dpr_data/faults.py), workers and all."""
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "DPR_FAULT": "unit:1"})
+    assert proc.wait(timeout=300) == -signal.SIGKILL
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+
+
 def test_resume_after_sigkill_equals_an_uninterrupted_build(sample_source, tmp_path):
     ref = tmp_path / "ref"
     build_scannet(cfg(sample_source, ref, frame_skip=1, shard_max_samples=8))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "dpr_data.cli", "build-scannet", str(sample_source), str(out), "--frame-skip", "1",
            "--shard-max-samples", "8", "--workers", "1", "--no-progress"]
-    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 60
-    while not list((out / STAGING).glob("*/*.json")) and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.01)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    kill_after_a_chunk(cmd)
     assert not read_manifest(out).complete, "the build finished before it could be killed"
     for p in out.rglob("*.tar"):
         assert not p.name.startswith("."), p  # no partial shard under a final name
@@ -277,13 +283,8 @@ def test_a_failed_or_killed_overwrite_leaves_the_previous_build_byte_identical(s
     # 2. the new build is killed mid-way; a rerun resumes it beside OUT, then swaps it in
     cmd = [sys.executable, "-m", "dpr_data.cli", "build-scannet", str(source_copy), str(out), "--frame-skip", "1",
            "--shard-max-samples", "8", "--workers", "1", "--no-progress", "--overwrite"]
-    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     stage = out / ".overwrite"
-    deadline = time.time() + 60
-    while not list((stage / STAGING).glob("*/*.json")) and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.01)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    kill_after_a_chunk(cmd)
     assert stage.is_dir(), "the build finished before it could be killed"
     assert tree_bytes(out) == before
     subprocess.run(cmd, check=True)

@@ -9,7 +9,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 from safetensors.torch import load_file
@@ -63,12 +62,10 @@ def test_killed_run_resumes_to_the_same_weights(run, demos, tmp_path):
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "dpr_models.cli", "bc", "--demos", str(demos), "--out", str(out), *FAST,
            "--eval-every", "0"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 300
-    while not (out / "checkpoints" / "last").exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    # killed right after its first epoch is committed (dpr_data/faults.py; `last` is 00000 first), then resumed
+    assert subprocess.run(cmd, env={**os.environ, "DPR_FAULT": "checkpoint:2"}, capture_output=True,
+                          timeout=600).returncode == -signal.SIGKILL
+    assert os.readlink(out / "checkpoints" / "last") == "00001"
     assert main(["bc", "--demos", str(demos), "--out", str(out), *FAST, "--eval-every", "0", "--resume"]) == 0
     # the first run's weights after its 2 epochs (it evaluated, which draws no training randomness)
     a = load_file(str(run / "checkpoints" / "last" / "model.safetensors"))
