@@ -14,16 +14,32 @@ from __future__ import annotations
 import os
 import signal
 
+from .errors import ConfigError
+
 ENV = "DPR_FAULT"
 
 _reached: dict[str, int] = {}
 
 
+POINTS = ("unit", "checkpoint")
+
+
+def _asked() -> tuple[str, int] | None:
+    spec = os.environ.get(ENV, "")
+    if not spec:
+        return None
+    where, _, count = spec.partition(":")
+    if where not in POINTS or not (count == "" or (count.isdigit() and int(count) >= 1)):
+        raise ConfigError(f"{ENV}={spec!r}: expected POINT or POINT:N with POINT one of {', '.join(POINTS)} "
+                          "and N >= 1 (or unset it)")
+    return where, int(count or 1)
+
+
 def point(name: str) -> None:
     """Count a pass through `name`; SIGKILL this process if DPR_FAULT asks for it here now."""
-    where, _, count = os.environ.get(ENV, "").partition(":")
-    if where != name:
+    asked = _asked()
+    if asked is None or asked[0] != name:
         return
     _reached[name] = _reached.get(name, 0) + 1
-    if _reached[name] >= int(count or 1):
+    if _reached[name] >= asked[1]:
         os.kill(os.getpid(), signal.SIGKILL)

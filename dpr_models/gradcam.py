@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from matplotlib import colormaps
 
-from dpr_data.loaders import DecodeError, ShardLoader, decode_member
+from dpr_data.loaders import DecodeError, ShardLoader, decode_member, frame_members
 
 from .devices import resolve_device
 from .encoders import resnet18_encoder, resolve_encoder_weights
@@ -85,11 +85,9 @@ class FrameTransform:
         self.resolution = resolution
 
     def __call__(self, key: str, members: dict[str, bytes], rng: np.random.Generator) -> dict:
-        for m in ("jpg", "depth.png", "json"):
-            if m not in members:
-                raise DecodeError(f"missing member .{m}")
+        depth_ext = frame_members(members)
         rgb = decode_member("jpg", members["jpg"])
-        raw = decode_member("depth.png", members["depth.png"])  # uint16, depth_unit metres per step
+        raw = decode_member(depth_ext, members[depth_ext])  # uint16, depth_unit metres per step
         unit = float(decode_member("json", members["json"]).get("depth_unit", 0.001))
         if raw.shape != rgb.shape[:2]:
             raise DecodeError(f"depth {raw.shape} and rgb {rgb.shape[:2]} differ in size")

@@ -2,8 +2,8 @@
 
     python pipelines/bench_loaders.py [--frames 400] [--resolution 224] [--batch-size 64]
 
-Source: build-scannet shards of a make-sample source (320x240 JPEG + 16-bit depth PNG). All three run in this
-process, one core, over the same samples, in this one run:
+Source: build-scannet shards of a make-sample source (320x240 JPEG + 16-bit depth PNG), and the same frames built
+with --depth-codec zstd (depth.npy.zst). All run in this process, one core, over the same samples, in this one run:
 - decode floor: decoding each sample's JPEG and depth PNG, nothing else;
 - dpr: `pretrain_loader` (num_workers=0): two augmented views, boxes, pooled depth, collated;
 - naive: `webdataset.WebDataset(...).decode("torchrgb")` (its default handlers; depth comes out 8-bit) and per-sample
@@ -28,18 +28,20 @@ from tables import print_table  # noqa: E402
 HERE = Path(__file__).resolve().parent
 
 
-def make_shards(work: Path, frames: int) -> Path:
+def make_shards(work: Path, frames: int, depth_codec: str = "png") -> Path:
     from dpr_data.scannet.build import build_scannet
     from dpr_data.scannet.config import BuildScanNetConfig
     from dpr_data.scannet.sample import make_sample
 
-    out = work / f"shards-{frames}"
+    out = work / (f"shards-{frames}" if depth_codec == "png" else f"shards-{frames}-{depth_codec}")
     if (out / "manifest.json").exists():
         return out
     src = work / f"source-{frames}"
-    shutil.rmtree(src, ignore_errors=True)
-    make_sample(src, frames=frames, scenes={"scene0000_00": "train", "scene0001_00": "train"}, unique_frames=40)
-    build_scannet(BuildScanNetConfig(source=src, out=out, frame_skip=1, max_invalid_depth=1.0, progress=False))
+    if not (src / "scans").is_dir():
+        shutil.rmtree(src, ignore_errors=True)
+        make_sample(src, frames=frames, scenes={"scene0000_00": "train", "scene0001_00": "train"}, unique_frames=40)
+    build_scannet(BuildScanNetConfig(source=src, out=out, frame_skip=1, max_invalid_depth=1.0, depth_codec=depth_codec,
+                                     progress=False))
     return out
 
 
@@ -53,6 +55,7 @@ def floor(out: Path, n: int) -> float:
     import cv2
 
     from dpr_data.shards.decode import decode_member
+    from dpr_data.shards.depth_codec import depth_member
     from dpr_data.shards.writer import iter_tar_samples
 
     cv2.setNumThreads(1)
@@ -60,7 +63,8 @@ def floor(out: Path, n: int) -> float:
     for url in shard_urls(out):
         for _, m in iter_tar_samples(url):
             decode_member("jpg", m["jpg"])
-            decode_member("depth.png", m["depth.png"])
+            ext = depth_member(m)
+            decode_member(ext, m[ext])
             k += 1
             if k == n:
                 return k / (time.perf_counter() - t)
@@ -135,6 +139,7 @@ def main() -> None:
     a = ap.parse_args()
     a.work.mkdir(parents=True, exist_ok=True)
     out = make_shards(a.work, a.frames)
+    zst = make_shards(a.work, a.frames, "zstd")  # the same frames, depth as depth.npy.zst
     n = (2 * a.frames - 20) // a.batch_size * a.batch_size
     ours(out, a.batch_size, a.resolution, a.batch_size, 0)  # warm the page cache and imports
     r, b = a.resolution, a.batch_size
@@ -149,6 +154,10 @@ def main() -> None:
         "dd": ("dpr pretrain_loader augment=device-decode: CPU loader part", ours(out, n, r, b, 0, "device-decode")),
         "dd+": (f"  + DeviceViews (decode, crops, pooling, photometric) on {a.device}",
                 ours(out, n, r, b, 0, "device-decode", True, a.device)),
+        "zfloor": ("decode floor, zstd depth (JPEG + depth.npy.zst)", floor(zst, n)),
+        "z": ("dpr pretrain_loader on zstd depth, 1 process", ours(zst, n, r, b, 0)),
+        "zu8": ("dpr pretrain_loader normalize=False on zstd depth", ours(zst, n, r, b, 0, normalize=False)),
+        "zdd": ("dpr augment=device-decode on zstd depth: CPU loader part", ours(zst, n, r, b, 0, "device-decode")),
         "w2": ("dpr pretrain_loader, 2 workers", ours(out, n, r, b, 2)),
         "w2u8": ("dpr pretrain_loader normalize=False, 2 workers", ours(out, n, r, b, 2, normalize=False)),
         "w2dev": ("dpr pretrain_loader augment=device, 2 workers", ours(out, n, r, b, 2, "device")),
@@ -158,6 +167,8 @@ def main() -> None:
     print_table(["pipeline", "samples/s", "dpr / this"], [[name, f"{sps:.1f}", f"{base / sps:.2f}x"]
                                                           for name, sps in rows.values()])
     pct = {k: f"{100 * v[1] / rows['floor'][1]:.0f}%" for k, v in rows.items()}
+    print(f"of the (PNG) decode floor: zstd depth: dpr {pct['z']}, uint8 views {pct['zu8']}, augment=device-decode "
+          f"{pct['zdd']}; one core at {rows['z'][1]:.0f} pairs/s beside the 625/core one H100 needs")
     print(f"of the decode floor: dpr {pct['dpr']}, uint8 views {pct['u8']}, augment=device {pct['dev']}, "
           f"augment=device-decode {pct['dd']} (their device halves then run batched on the GPU); "
           f"{base / rows['naive'][1]:.2f}x the naive pipeline")

@@ -41,8 +41,8 @@ SAMPLE_FRAMES = 22  # frame 20 has lost tracking (see dpr_data/scannet/sample.py
 # Ray, no S3 server, no whole pipeline); `make test` all but `slow`. A test is put in a tier by the fixtures it
 # uses (their whole closure) or by its module (SIM_MODULES: modules that make envs themselves); under
 # DPR_TEST_TIER=fast, importing the simulator or Ray in this process fails the test, so a missing mark shows.
-SIM_FIXTURES = {"ms3_demos", "ms2_demos", "ms3_plan_demos", "pickcube"}
-RENDER_FIXTURES = {"pickcube", "ms3_plan_demos"}  # they render cameras (the others convert recorded pixels)
+SIM_FIXTURES = {"ms3_demos", "ms2_demos", "ms3_plan_demos", "pickcube", "dart_pickcube"}
+RENDER_FIXTURES = {"pickcube", "ms3_plan_demos", "dart_pickcube"}  # they render cameras (the others convert recorded pixels)
 LOCAL_FIXTURES = {  # module-local fixtures that convert or collect demos: {module: {fixture: tiers}}
     "tests/dpr_data/loaders/test_short_shards.py": {"demos": ("sim",)},
     "tests/dpr_data/loaders/test_bc.py": {"rgbd_dir": ("sim",)},
@@ -65,6 +65,9 @@ BY_NODE = {  # nodeid prefixes (a module, or one test) whose tests make envs or 
     "tests/dpr_models/rl/test_train.py": ("sim",),
     "tests/dpr_models/rl/test_demo_start_probe.py": ("sim",),
     "tests/pipelines/test_expert_stages.py": ("sim",),
+    "tests/dpr_data/engines/test_ray.py::test_collect_demos_on_ray_is_byte_identical": ("sim", "render"),
+    "tests/dpr_data/loaders/test_unfinished.py::test_every_loader_names_an_unfinished_build": ("ray",),
+    "tests/dpr_data/loaders/test_short_shards.py::test_every_whole_split_reader_refuses_a_cut_shard_by_name": ("ray",),
 }
 TIERS = ("sim", "render", "ray", "s3", "e2e")
 

@@ -33,6 +33,8 @@ MEMBER_DOCS = {
     SCANNET_KIND: {
         "jpg": "RGB in the depth camera's grid, at the stored size",
         "depth.png": "depth, millimetres (depth_unit 0.001 m), 0 = invalid",
+        "depth.npy.zst": "depth, millimetres (depth_unit 0.001 m), 0 = invalid: a uint16 .npy compressed by zstd "
+                         "(np.load(io.BytesIO(zstandard.decompress(b))))",
         "json": "scene_id, frame_index, timestamps, camera_to_world (4x4, camera to world, metres), "
                 "intrinsics (3x3 at the stored size), depth_unit, width, height",
     },

@@ -175,18 +175,21 @@ def ray_session(workers: int, address: str | None) -> Iterator:
     address = address or os.environ.get("RAY_ADDRESS") or None
     if address:
         _check_answers(address)
-    # no address: a new local Ray ("local"; None would join one that `ray start` left running)
-    kw = {} if address else {"num_cpus": workers or len(os.sched_getaffinity(0))}
-    before = {p.pid for p in _descendants()}
+    local = address in (None, "local")  # a new local Ray ("local"; None would join one `ray start` left running)
+    kw = {"num_cpus": workers or len(os.sched_getaffinity(0))} if local else {}
+    before = {p.pid for p in _ray_descendants()} if local else set()
 
     def shutdown() -> None:
-        started = [p for p in _descendants() if p.pid not in before] if not address else []
-        ray.shutdown()
-        _end(started)
+        started = [p for p in _ray_descendants() if p.pid not in before] if local else []
+        try:
+            ray.shutdown()
+        finally:
+            if local:
+                _end(started, before)
 
     try:
         with _fd2_muted():  # Ray's C++ client logs each retry of an address that is not a Ray head to fd 2
-            ray.init(address=address or "local", include_dashboard=False, logging_level=logging.WARNING,
+            ray.init(address="local" if local else address, include_dashboard=False, logging_level=logging.WARNING,
                      log_to_driver=False, **kw)
     except (ConnectionError, RuntimeError, ValueError) as e:
         shutdown()
@@ -201,32 +204,47 @@ def ray_session(workers: int, address: str | None) -> Iterator:
         shutdown()
 
 
-def _descendants() -> list:
-    """This process's descendants that are Ray's (GCS, raylet, its agents and workers)."""
+def _is_ray(p) -> bool:
+    """A process of Ray's own: its executables (GCS, raylet), a worker (named ray::...), or Python running a
+    module of the installed ray package (its agents, log monitor)."""
     import psutil
 
-    out = []
     try:
-        children = psutil.Process().children(recursive=True)
+        cmd = p.cmdline()
     except psutil.Error:
-        return out
-    for p in children:
-        try:
-            cmd = " ".join(p.cmdline())
-        except psutil.Error:
-            continue
-        if "ray::" in cmd or "raylet" in cmd or "gcs_server" in cmd or f"{os.sep}ray{os.sep}" in cmd:
-            out.append(p)
-    return out
+        return False
+    if not cmd:
+        return False
+    package = os.path.dirname(_import_ray().__file__) + os.sep
+    return (os.path.basename(cmd[0]) in ("raylet", "gcs_server") or cmd[0].startswith("ray::")
+            or any(arg.startswith(package) for arg in cmd[1:3]))
 
 
-def _end(processes: list) -> None:
-    """End what the local Ray started that ray.shutdown() left running: interrupted while it started, its
-    dashboard and runtime-env agents outlive the raylet by about a minute (measured), then go on their own.
-    SIGTERM first (Ray's processes clean up on it), SIGKILL a second later."""
+def _ray_descendants(of=None) -> list:
+    """The descendants of `of` (this process) that are Ray's."""
+    import psutil
+
+    try:
+        children = (of or psutil.Process()).children(recursive=True)
+    except psutil.Error:
+        return []
+    return [p for p in children if _is_ray(p)]
+
+
+def _end(processes: list, spare: set[int]) -> None:
+    """End what the local Ray started that ray.shutdown() left running (interrupted while it started, its
+    dashboard and runtime-env agents outlived the raylet by about a minute, measured), with whatever those
+    started since (pids in `spare`, alive before the run's Ray, aside): SIGTERM first (Ray's processes clean up
+    on it), SIGKILL a second later."""
     import psutil
 
     _, alive = psutil.wait_procs(processes, timeout=0.2)
+    seen = {p.pid for p in alive}
+    for p in list(alive):
+        for child in _ray_descendants(p):
+            if child.pid not in seen and child.pid not in spare:
+                seen.add(child.pid)
+                alive.append(child)
     for signal_them in ("terminate", "kill"):
         for p in alive:
             try:

@@ -2,8 +2,10 @@
 
 Two measurements on the same split:
 1. The real loader (N workers): samples/s, time to first batch, peak RSS of the process tree.
-2. One process, stage by stage over the same samples: reading (tar), decoding (JPEG/PNG/npy), augmenting
-   (crops, jitter, pooling / stacking, normalising), collating (to tensors): the share of each.
+2. One process, stage by stage over the same samples, the share of each: for the pretrain stream reading
+   (tar), JPEG decode, depth decode, the json, crop/resize/flip, depth pooling (summed-area tables and cells),
+   colour jitter/blur/normalising, collating (to tensors); for BC reading, decoding, the rest of the
+   transform and collating.
 """
 
 from __future__ import annotations
@@ -75,30 +77,45 @@ def measure_loader(cfg: BenchLoader) -> dict:
             "first_batch_s": first, "peak_rss_mb": rss.peak / 2**20, "batches": n}
 
 
+PRETRAIN_STAGES = ("read", "jpeg decode", "depth decode", "json", "crop, resize, flip", "depth pooling",
+                   "colour jitter, blur, normalise", "collate")
+BC_STAGES = ("read", "decode", "augment", "collate")
+
+
 def measure_stages(cfg: BenchLoader) -> dict[str, float]:
-    """Seconds per stage for batch_size * min(batches, 5) samples, in this process."""
+    """Seconds per stage for batch_size * min(batches, 5) samples, in this process: for the pretrain stream
+    each step of its transform (PRETRAIN_STAGES, timed inside it by a pretrain.Stages), for BC reading,
+    decoding, the rest of the transform and collating (BC_STAGES)."""
+    from .plan import ShardSpan
+    from .pretrain import PretrainTransform, Stages
     from .stream import iter_span
 
     loader = _loader(cfg, 0)
     transform, collate = loader.transform, loader.collate
+    stages = None
+    if isinstance(transform, PretrainTransform):
+        stages = Stages()
+        transform = PretrainTransform(transform.resolution, transform.scale, transform.augment, transform.normalize,
+                                      stages)
     rng = np.random.default_rng(0)
     want = cfg.batch_size * min(cfg.batches, 5)
-    times = {"read": 0.0, "decode": 0.0, "augment": 0.0, "collate": 0.0}
+    times = {k: 0.0 for k in (PRETRAIN_STAGES if stages is not None else BC_STAGES)}
     batch, count = [], 0
-    from .plan import ShardSpan
-
     for path, num in loader.shards:
         t = time.perf_counter()
         try:
             for key, members in iter_span(loader.root, ShardSpan(path, 0, num)):
                 times["read"] += time.perf_counter() - t
-                t = time.perf_counter()
-                for ext, data in members.items():
-                    decode_member(ext, data)
-                times["decode"] += time.perf_counter() - t
-                t = time.perf_counter()
-                batch.append(transform(key, members, rng))  # decodes again, then augments
-                times["augment"] += time.perf_counter() - t
+                if stages is None:
+                    t = time.perf_counter()
+                    for ext, data in members.items():
+                        decode_member(ext, data)
+                    times["decode"] += time.perf_counter() - t
+                    t = time.perf_counter()
+                    batch.append(transform(key, members, rng))  # decodes again, then augments
+                    times["augment"] += time.perf_counter() - t
+                else:
+                    batch.append(transform(key, members, rng))  # its stages timed inside
                 count += 1
                 if len(batch) == cfg.batch_size:
                     t = time.perf_counter()
@@ -112,7 +129,10 @@ def measure_stages(cfg: BenchLoader) -> dict[str, float]:
             log.warning("stage split: skipped the rest of %s: %s", loader.root / path, e)
         if count >= want:
             break
-    times["augment"] = max(0.0, times["augment"] - times["decode"])  # the transform's own decode is not augmenting
+    if stages is None:
+        times["augment"] = max(0.0, times["augment"] - times["decode"])  # the transform's own decode is not augmenting
+    else:
+        times.update({k: v for k, v in stages.seconds.items() if k in times})
     times["samples"] = count
     return times
 
@@ -120,7 +140,8 @@ def measure_stages(cfg: BenchLoader) -> dict[str, float]:
 def report(cfg: BenchLoader) -> str:
     real = measure_loader(cfg)
     st = measure_stages(cfg)
-    total = sum(st[k] for k in ("read", "decode", "augment", "collate")) or 1.0
+    names = [k for k in st if k != "samples"]
+    total = sum(st[k] for k in names) or 1.0
     lines = [
         f"{cfg.path} ({cfg.kind}, split {cfg.split}, batch {cfg.batch_size}, {cfg.workers} workers, "
         f"{len(os.sched_getaffinity(0))} cores)",
@@ -129,7 +150,7 @@ def report(cfg: BenchLoader) -> str:
         f"{real['first_batch_s']:.2f} s; peak RSS {real['peak_rss_mb']:.0f} MB",
         f"one process, per sample ({st['samples']} samples):",
     ]
-    for k in ("read", "decode", "augment", "collate"):
-        lines.append(f"  {k:<8}{1000 * st[k] / st['samples']:8.2f} ms  {100 * st[k] / total:5.1f}%")
+    for k in names:
+        lines.append(f"  {k:<32}{1000 * st[k] / st['samples']:8.3f} ms  {100 * st[k] / total:5.1f}%")
     lines.append(f"  single-process ceiling {st['samples'] / total:.1f} samples/s per core")
     return "\n".join(lines)

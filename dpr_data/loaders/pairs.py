@@ -35,7 +35,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..errors import DprDataError
 from ..geometry import correspondences
-from ..shards.decode import DecodeError, decode_member
+from ..shards.decode import DecodeError, decode_member, frame_members
 from ..shards.manifest import SplitRecord
 from .cells import ENCODER_STRIDE, feature_cells
 from .plan import ShardSpan
@@ -251,11 +251,9 @@ class _PairStream(IterableDataset):
         self.l, self.epoch, self.skip, self.offset = loader, epoch, skip, offset
 
     def _decode(self, members: dict[str, bytes]) -> tuple[np.ndarray, np.ndarray, dict]:
-        for m in ("jpg", "depth.png", "json"):
-            if m not in members:
-                raise DecodeError(f"missing member .{m}")
+        depth_ext = frame_members(members)
         meta = decode_member("json", members["json"])
-        raw = decode_member("depth.png", members["depth.png"])
+        raw = decode_member(depth_ext, members[depth_ext])
         rgb = decode_member("jpg", members["jpg"])
         if raw.shape != rgb.shape[:2]:
             raise DecodeError(f"depth {raw.shape} and rgb {rgb.shape[:2]} differ in size")

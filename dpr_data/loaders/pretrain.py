@@ -22,13 +22,16 @@ from __future__ import annotations
 
 import math
 import os
+import time
+from collections import defaultdict
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import torch
 
-from ..shards.decode import DecodeError, decode_member
+from ..shards.decode import DecodeError, decode_member, frame_members
 from .cells import feature_cells, window_edges
 from .stream import ShardLoader
 
@@ -71,6 +74,26 @@ def crop_box(h: int, w: int, rng: np.random.Generator, scale=(0.08, 1.0), ratio=
     else:
         cw, ch = w, h
     return (w - cw) // 2, (h - ch) // 2, cw, ch
+
+
+class Stages:
+    """Seconds per named stage of the transform, summed over the samples it was given to (bench-loader's
+    profile: `PretrainTransform(..., stages=Stages())`); without one the transform times nothing."""
+
+    def __init__(self) -> None:
+        self.seconds: defaultdict[str, float] = defaultdict(float)
+
+    @contextmanager
+    def __call__(self, name: str):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] += time.perf_counter() - t
+
+
+def _untimed(name: str):
+    return nullcontext()
 
 
 class DepthPooler:
@@ -202,49 +225,56 @@ def view_geometry(h: int, w: int, a: ViewAugment, resolution: int, rng: np.rando
 
 def augment_view(rgb: np.ndarray, depth: np.ndarray | DepthPooler | None, a: ViewAugment, resolution: int,
                  rng: np.random.Generator, scale=(0.08, 1.0), on_device: bool = False,
-                 normalize: bool = True, geometry: list | None = None) -> dict[str, np.ndarray]:
+                 normalize: bool = True, geometry: list | None = None, stage=_untimed) -> dict[str, np.ndarray]:
     """One view of a frame: rgb (H, W, 3) uint8 and its depth on the same grid (metres, or a DepthPooler).
 
     on_device: stop after the geometry (crop, resize, flip, depth pooling) and return the view as uint8
     with its drawn photometric parameters (`aug`), for PhotometricAugment to apply batched on the device.
     normalize=False: the augmented view stays uint8 (device.FinishViews normalises it). `geometry`: a list that
-    receives (box, flip), for callers that map points into the view (the pair stream)."""
+    receives (box, flip), for callers that map points into the view (the pair stream). `stage`: a Stages, to
+    time the view's geometry, depth pooling and photometric half apart."""
     if depth is None:  # colour only (the pair stream, which matches cells through its own geometry)
         pooler, (h, w) = None, rgb.shape[:2]
     else:
-        pooler = depth if isinstance(depth, DepthPooler) else DepthPooler(np.ascontiguousarray(depth, np.float32))
+        with stage("depth pooling"):
+            pooler = depth if isinstance(depth, DepthPooler) else DepthPooler(np.ascontiguousarray(depth, np.float32))
         h, w = pooler.shape
-    box, flip, coords = view_geometry(h, w, a, resolution, rng, scale)
-    if geometry is not None:
-        geometry.append((box, flip))
-    x0, y0, cw, ch = box
-    crop = rgb[y0:y0 + ch, x0:x0 + cw]
-    # area averaging where a crop shrinks 2x or more; below that bilinear is within about a grey level of it
-    # at a fifth of the cost (OpenCV's INTER_AREA is slow for non-integer factors)
-    interp = cv2.INTER_AREA if max(cw, ch) >= 2 * resolution else cv2.INTER_LINEAR
-    img8 = cv2.resize(crop, (resolution, resolution), interpolation=interp)
-    if flip:
-        img8 = cv2.flip(img8, 1)
+    with stage("crop, resize, flip"):
+        box, flip, coords = view_geometry(h, w, a, resolution, rng, scale)
+        if geometry is not None:
+            geometry.append((box, flip))
+        x0, y0, cw, ch = box
+        crop = rgb[y0:y0 + ch, x0:x0 + cw]
+        # area averaging where a crop shrinks 2x or more; below that bilinear is within about a grey level of it
+        # at a fifth of the cost (OpenCV's INTER_AREA is slow for non-integer factors)
+        interp = cv2.INTER_AREA if max(cw, ch) >= 2 * resolution else cv2.INTER_LINEAR
+        img8 = cv2.resize(crop, (resolution, resolution), interpolation=interp)
+        if flip:
+            img8 = cv2.flip(img8, 1)
     out = {"coords": coords}
     if pooler is not None:
-        pooled, valid = pooler.pool(box, flip, resolution)
+        with stage("depth pooling"):
+            pooled, valid = pooler.pool(box, flip, resolution)
         out.update(depth=pooled[None], depth_valid=valid[None])
-    if on_device:
-        return {"view": np.ascontiguousarray(img8.transpose(2, 0, 1)), **out, "aug": photometric_params(a, rng)}
-    return {"view": photometric_u8(img8, photometric_params(a, rng), normalize), **out}
+    with stage("colour jitter, blur, normalise"):
+        if on_device:
+            return {"view": np.ascontiguousarray(img8.transpose(2, 0, 1)), **out, "aug": photometric_params(a, rng)}
+        return {"view": photometric_u8(img8, photometric_params(a, rng), normalize), **out}
 
 
 AUGMENT_MODES = ("loader", "device", "device-decode")
 
 
 class PretrainTransform:
-    """Decodes one build-scannet sample (jpg + depth.png + json) into two views."""
+    """Decodes one build-scannet sample (jpg + depth.png or depth.npy.zst + json) into two views."""
 
-    def __init__(self, resolution: int, scale=(0.08, 1.0), augment: str = "loader", normalize: bool = True):
+    def __init__(self, resolution: int, scale=(0.08, 1.0), augment: str = "loader", normalize: bool = True,
+                 stages: Stages | None = None):
         if augment not in AUGMENT_MODES:
             raise ValueError(f"augment must be one of {', '.join(AUGMENT_MODES)}, got {augment!r}")
         self.resolution, self.scale, self.augment = resolution, scale, augment
         self.on_device, self.normalize = augment == "device", normalize
+        self.stage = stages if stages is not None else _untimed
 
     def _encoded(self, key: str, jpeg: bytes, raw: np.ndarray, unit: float, rng: np.random.Generator) -> dict:
         """augment="device-decode": the JPEG stays encoded; boxes, flips and parameters are drawn here, in the
@@ -261,19 +291,24 @@ class PretrainTransform:
         return out
 
     def __call__(self, key: str, members: dict[str, bytes], rng: np.random.Generator) -> dict:
-        for m in ("jpg", "depth.png", "json"):
-            if m not in members:
-                raise DecodeError(f"missing member .{m}")
-        raw = decode_member("depth.png", members["depth.png"])  # uint16 until here
-        unit = float(decode_member("json", members["json"]).get("depth_unit", 0.001))
+        depth_ext = frame_members(members)
+        stage = self.stage
+        with stage("depth decode"):
+            raw = decode_member(depth_ext, members[depth_ext])  # uint16 until here
+        with stage("json"):
+            unit = float(decode_member("json", members["json"]).get("depth_unit", 0.001))
         if self.augment == "device-decode":
             return self._encoded(key, members["jpg"], raw, unit, rng)
-        rgb = decode_member("jpg", members["jpg"])
+        with stage("jpeg decode"):
+            rgb = decode_member("jpg", members["jpg"])
         if raw.shape != rgb.shape[:2]:
             raise DecodeError(f"depth {raw.shape} and rgb {rgb.shape[:2]} differ in size")
-        depth = DepthPooler(raw, unit)
-        v1 = augment_view(rgb, depth, VIEW1, self.resolution, rng, self.scale, self.on_device, self.normalize)
-        v2 = augment_view(rgb, depth, VIEW2, self.resolution, rng, self.scale, self.on_device, self.normalize)
+        with stage("depth pooling"):
+            depth = DepthPooler(raw, unit)
+        v1 = augment_view(rgb, depth, VIEW1, self.resolution, rng, self.scale, self.on_device, self.normalize,
+                          stage=stage)
+        v2 = augment_view(rgb, depth, VIEW2, self.resolution, rng, self.scale, self.on_device, self.normalize,
+                          stage=stage)
         return {"key": key, "depth_range": depth.depth_range, **{f"{k}1": v for k, v in v1.items()},
                 **{f"{k}2": v for k, v in v2.items()}}
 

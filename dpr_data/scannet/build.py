@@ -264,7 +264,7 @@ def _build(cfg: BuildScanNetConfig) -> BuildReport:
     final = as_path(cfg.out, OutputError)  # a folder, or a URL published to when complete
     scenes = find_scenes(cfg.source)
     old, out = prepare_output(final, cfg)  # out: where this run writes (final, or its --overwrite staging)
-    opts = EncodeOptions(cfg.out_size, cfg.jpeg_quality, cfg.max_invalid_depth)
+    opts = EncodeOptions(cfg.out_size, cfg.jpeg_quality, cfg.max_invalid_depth, cfg.depth_codec)
     manifest = Manifest(kind=KIND, config=cfg.output_config())
 
     wanted: dict[str, list[SceneSource]] = {s: [] for s in SPLITS}

@@ -31,6 +31,9 @@ class BuildScanNetConfig:
     """Stored WIDTHxHEIGHT of RGB and depth, both in the depth camera's grid."""
     jpeg_quality: int = 90
     """JPEG quality of the stored RGB."""
+    depth_codec: Literal["png", "zstd"] = "png"
+    """Lossless coding of the stored depth: png (depth.png, 16-bit PNG) or zstd (depth.npy.zst, a .npy under
+    Zstandard: smaller and faster to decode; the same values)."""
     fraction: float = 1.0
     """Keep this deterministic fraction of scenes (seeded hash of the scene id; nested across fractions)."""
     fraction_seed: int = 0
@@ -94,4 +97,6 @@ class BuildScanNetConfig:
         for k in ("out", "workers", "engine", "ray_address", "on_error", "overwrite", "progress"):
             d.pop(k)
         d["source"] = location(self.source)
+        if d["depth_codec"] == "png":  # builds from before the option hold PNG depth and do not name it
+            d.pop("depth_codec")
         return d

@@ -2,7 +2,8 @@
 
 A sample is `<scene_id>/<frame_index:06d>` with members
   jpg        RGB in the depth camera's grid, at the stored size
-  depth.png  uint16 PNG, millimetres, 0 = invalid
+  depth.png  uint16 PNG, millimetres, 0 = invalid (or depth.npy.zst with --depth-codec zstd: the same values,
+             a zstd-compressed .npy; shards/depth_codec.py)
   json       scene_id, frame_index, timestamp_color, timestamp_depth, camera_to_world (4x4, camera to world,
              metres), intrinsics (3x3 at the stored size), depth_unit (0.001: metres per stored unit), width, height
 """
@@ -21,6 +22,7 @@ import numpy as np
 import pyarrow as pa
 
 from ..errors import SourceError
+from ..shards.depth_codec import encode_depth
 from ..shards.manifest import write_json_atomic
 from ..shards.writer import TarFileWriter
 from .align import AlignPlan, depth_to_millimetres
@@ -28,8 +30,6 @@ from .sens import DamagedFrame, FrameEntry, decode_color, decode_depth
 from .source import SceneSource, open_scan
 
 DEPTH_UNIT = 0.001  # metres per stored depth unit
-PNG_COMPRESSION = 1  # zlib level of the depth PNG: 1 is ~3x faster to write than 3, ~8% larger
-MEMBER_ORDER = ("jpg", "depth.png", "json")
 
 INDEX_SCHEMA = pa.schema([
     ("key", pa.string()),
@@ -52,6 +52,7 @@ class EncodeOptions:
     out_size: tuple[int, int]
     jpeg_quality: int
     max_invalid_depth: float
+    depth_codec: str = "png"
 
 
 @dataclass(frozen=True)
@@ -101,11 +102,11 @@ def _open(scene: SceneSource, options: EncodeOptions):
 
 
 def encode_frame(scene_id: str, entry: FrameEntry, rgb_bgr: np.ndarray, depth_mm: np.ndarray,
-                 intrinsics: np.ndarray, jpeg_quality: int) -> dict[str, bytes]:
-    """The members of one sample, in MEMBER_ORDER."""
+                 intrinsics: np.ndarray, jpeg_quality: int, depth_codec: str = "png") -> dict[str, bytes]:
+    """The members of one sample, in order: jpg, the depth member of `depth_codec`, json."""
     ok1, jpg = cv2.imencode(".jpg", rgb_bgr, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-    ok2, png = cv2.imencode(".png", depth_mm, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION])
-    assert ok1 and ok2
+    assert ok1
+    depth_ext, depth = encode_depth(depth_mm, depth_codec)
     meta = {
         "scene_id": scene_id,
         "frame_index": entry.index,
@@ -117,7 +118,7 @@ def encode_frame(scene_id: str, entry: FrameEntry, rgb_bgr: np.ndarray, depth_mm
         "width": int(depth_mm.shape[1]),
         "height": int(depth_mm.shape[0]),
     }
-    return {"jpg": jpg.tobytes(), "depth.png": png.tobytes(),
+    return {"jpg": jpg.tobytes(), depth_ext: depth,
             "json": json.dumps(meta, sort_keys=True, separators=(",", ":")).encode()}
 
 
@@ -161,7 +162,7 @@ def process_chunk(task: ChunkTask) -> ChunkResult:
                 continue
             depth_mm = plan.depth(depth_to_millimetres(depth, h.depth_shift))
             members = encode_frame(scene.scene_id, entry, plan.color(color), depth_mm, plan.intrinsics,
-                                   task.options.jpeg_quality)
+                                   task.options.jpeg_quality, task.options.depth_codec)
             key = sample_key(scene.scene_id, entry.index)
             writer.add(key, members)
             result.rows.append({

@@ -16,9 +16,10 @@ import cv2
 import numpy as np
 
 from ..quiet import c_stderr
+from .depth_codec import DepthCodecError, decode_zstd_npy, depth_member
 
 
-class DecodeError(ValueError):
+class DecodeError(DepthCodecError):
     """A member's bytes are not what its extension says."""
 
 
@@ -46,10 +47,29 @@ def png_problem(data: bytes) -> str | None:
     return "no IEND chunk (truncated?)"
 
 
+def frame_members(members: dict) -> str:
+    """Check a build-scannet sample has its jpg, one depth member and its json; the depth member's extension."""
+    for m in ("jpg", "json"):
+        if m not in members:
+            raise DecodeError(f"missing member .{m}")
+    try:
+        return depth_member(members)
+    except KeyError:
+        raise DecodeError("missing member .depth.png (or .depth.npy.zst)") from None
+
+
 def decode_member(ext: str, data: bytes) -> Any:
-    """Decode one member: jpg -> (H,W,3) uint8 RGB; *depth.png -> (H,W) uint16; png -> uint8 RGB or gray;
-    json -> object; npy -> array (allow_pickle=False); txt -> str."""
+    """Decode one member: jpg -> (H,W,3) uint8 RGB; *depth.png and *depth.npy.zst -> (H,W) uint16; png -> uint8
+    RGB or gray; json -> object; npy (and npy.zst) -> array (allow_pickle=False); txt -> str."""
     kind = ext.rsplit(".", 1)[-1]  # "proprio.npy" is an npy, "base_camera.depth.png" a png
+    if ext.endswith("npy.zst"):  # depth_codec "zstd": a .npy compressed by zstd
+        try:
+            a = decode_zstd_npy(data)
+        except DepthCodecError as e:
+            raise DecodeError(f"{ext}: {e}") from None
+        if ext.endswith("depth.npy.zst") and (a.dtype != np.uint16 or a.ndim != 2):
+            raise DecodeError(f"{ext} is {a.dtype} with shape {a.shape}, expected 2-D uint16")
+        return a
     if kind == "json":
         try:
             return json.loads(data)

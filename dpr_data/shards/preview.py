@@ -10,6 +10,7 @@ import numpy as np
 
 from ..errors import ConfigError, ShardError
 from ..shards.decode import decode_member
+from ..shards.depth_codec import DEPTH_MEMBERS
 from .manifest import STATE_ONLY, read_manifest, state_only
 from .writer import iter_tar_samples
 
@@ -17,7 +18,7 @@ DEPTH_RANGE_MM = (300, 5000)
 
 
 def _tile(ext: str, img: np.ndarray) -> np.ndarray:
-    if ext == "depth.png":
+    if ext in DEPTH_MEMBERS:
         lo, hi = DEPTH_RANGE_MM
         scaled = np.clip((img.astype(np.float32) - lo) / (hi - lo) * 255, 0, 255).astype(np.uint8)
         tile = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)

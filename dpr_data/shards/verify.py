@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from ..errors import ShardError
 from ..shards.decode import DecodeError, decode_member
+from ..shards.depth_codec import DEPTH_MEMBERS
 from ..storage import as_path
 from .index import read_index
 from .manifest import read_manifest
@@ -138,13 +139,13 @@ def _differ(a, b) -> bool:
 
 def _frame_row_problems(row: dict, split: str, decoded: dict) -> list[str]:
     """A ScanNet index row against its sample: split, scene, frame, timestamps and pose from the json, the depth
-    statistics recomputed from the depth PNG."""
+    statistics recomputed from the depth member."""
     meta = decoded.get("json")
     if not isinstance(meta, dict):
         return []
     want = {"split": split, "scene": meta.get("scene_id"), "frame": meta.get("frame_index"),
             "timestamp_color": meta.get("timestamp_color"), "timestamp_depth": meta.get("timestamp_depth")}
-    depth = decoded.get("depth.png")
+    depth = next((decoded[ext] for ext in DEPTH_MEMBERS if ext in decoded), None)
     if isinstance(depth, np.ndarray):
         unit = float(meta.get("depth_unit", 0.001))
         valid = depth[depth > 0]

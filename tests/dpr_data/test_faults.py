@@ -17,3 +17,13 @@ def test_a_process_is_killed_at_the_pass_asked_for_and_only_there(spec, passes, 
     r = subprocess.run([sys.executable, "-c", code], env={**os.environ, "DPR_FAULT": spec}, capture_output=True,
                        text=True, timeout=60)
     assert (r.returncode == -signal.SIGKILL) == killed and ("survived" in r.stdout) == (not killed), r.stderr
+
+
+@pytest.mark.parametrize("spec", ["checkpoint:x", "unit:0", "unit:1:2", "elsewhere:1"])
+def test_a_malformed_fault_is_one_line_naming_the_variable(spec, monkeypatch):
+    from dpr_data import faults
+    from dpr_data.errors import ConfigError
+
+    monkeypatch.setenv("DPR_FAULT", spec)
+    with pytest.raises(ConfigError, match=f"DPR_FAULT='{spec}': expected POINT or POINT:N"):
+        faults.point("unit")

@@ -31,8 +31,8 @@ def test_checked_in_sample_cards_are_current(tmp_path):
         # manifest.json records the build's absolute source folder: its size and hash follow the clone
         fresh, kept = (re.sub(rb"\| `manifest.json` \|[^\n]*", b"", x) for x in (fresh, kept))
         assert fresh == kept, f"data_cards/{name}/README.md is stale: run `python pipelines/sample_cards.py`"
-        # the preview by its pixels, not its PNG bytes (another zlib or libpng writes other bytes for the same image)
+        # the preview by its pixels, exactly, not its PNG bytes (another zlib or libpng writes other bytes for the
+        # same image)
         a, b = (cv2.imread(str(d / name / "samples.png"), cv2.IMREAD_UNCHANGED) for d in (tmp_path / "cards",
                                                                                           REPO / "data_cards"))
-        assert a is not None and b is not None and a.shape == b.shape, f"data_cards/{name}/samples.png is stale"
-        assert np.abs(a.astype(np.int16) - b).mean() < 1.0, f"data_cards/{name}/samples.png is stale"
+        assert a is not None and b is not None and np.array_equal(a, b), f"data_cards/{name}/samples.png is stale"

@@ -197,7 +197,14 @@ def test_ctrl_c_while_the_command_starts_its_own_ray_is_one_line_at_once_and_a_r
     time.sleep(after_s)
     started = psutil.Process(proc.pid).children(recursive=True)  # GCS, raylet, workers: some in their own groups
     code, err, alive = ctrl_c(proc, deadline_s=30)  # measured: 0.2-4 s
-    alive += [p.pid for p in started if p.is_running() and p.status() != psutil.STATUS_ZOMBIE]
+
+    def running(p) -> bool:
+        try:
+            return p.is_running() and p.status() != psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return False
+
+    alive += [p.pid for p in started if running(p)]
     assert not alive
     if code != 0:  # it may have finished first on a fast machine
         assert code == 130 and err[-1] == "dpr-data: error: interrupted; rerun the same command to resume", err

@@ -16,13 +16,15 @@ def test_bench_loader_reports_stages(sample_source, tmp_path):
                         "--workers", "1", "--batch-size", "4", "--batches", "3", "--resolution", "64"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    for word in ("samples/s", "first batch after", "peak RSS", "read", "decode", "augment", "collate"):
+    for word in ("samples/s", "first batch after", "peak RSS"):
         assert word in r.stdout
     import re
 
-    stages = {m[0]: (float(m[1]), float(m[2])) for m in re.findall(r"^\s+(read|decode|augment|collate)\s+([\d.]+) ms\s+([\d.]+)%",
+    from dpr_data.loaders.doctor import PRETRAIN_STAGES
+
+    stages = {m[0]: (float(m[1]), float(m[2])) for m in re.findall(r"^\s+(\S.*?)\s{2,}([\d.]+) ms\s+([\d.]+)%",
                                                                   r.stdout, re.M)}
-    assert set(stages) == {"read", "decode", "augment", "collate"}, r.stdout
+    assert set(stages) == set(PRETRAIN_STAGES), r.stdout  # every step of the transform, timed apart
     assert all(ms > 0 for ms, _ in stages.values()) and abs(sum(pct for _, pct in stages.values()) - 100) < 0.5
     rates = [float(x) for x in re.findall(r"([\d.]+) samples/s", r.stdout)]
     assert rates and all(x > 0 for x in rates), r.stdout

@@ -7,6 +7,7 @@ import json
 import shutil
 
 import numpy as np
+import pytest
 import webdataset as wds
 
 from dpr_data.loaders import ray_dataset
@@ -26,8 +27,20 @@ def same(a, b) -> bool:
     return np.asarray(a).dtype == np.asarray(b).dtype and np.array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_ray_dataset_rows_equal_our_decoding(ray_local, shards_skip2, ms3_demos):
-    for path in (shards_skip2, ms3_demos):
+@pytest.fixture(scope="module")
+def zstd_build(sample_source, tmp_path_factory):
+    """The sample built as shards_skip2 is, depth as depth.npy.zst."""
+    from dpr_data.scannet.build import build_scannet
+    from dpr_data.scannet.config import BuildScanNetConfig
+
+    out = tmp_path_factory.mktemp("zstd") / "shards"
+    build_scannet(BuildScanNetConfig(source=sample_source, out=out, frame_skip=2, workers=1, depth_codec="zstd",
+                                     progress=False))
+    return out
+
+
+def test_ray_dataset_rows_equal_our_decoding(ray_local, shards_skip2, ms3_demos, zstd_build):
+    for path in (shards_skip2, ms3_demos, zstd_build):
         ref = ours(path, "train")
         ds = ray_dataset(path, "train")
         rows = {r["__key__"]: r for r in ds.iter_rows()}
@@ -53,15 +66,17 @@ def test_read_webdatasets_own_decoder_keeps_depth_and_rgb(ray_local, shards_skip
         assert rows[key]["json"] == m["json"]
 
 
-def test_hugging_face_datasets_streams_a_build_through_its_cards_configs(shards_skip2, ms3_demos, tmp_path):
+def test_hugging_face_datasets_streams_a_build_through_its_cards_configs(shards_skip2, ms3_demos, zstd_build,
+                                                                       tmp_path):
     """`load_dataset(<build with its card>, split=..., streaming=True)`, the snippet the cards print, run on local
-    files: the split's samples in shard order, depth and proprio arrays exact, RGB within a grey level."""
+    files: the split's samples in shard order, depth and proprio arrays exact, RGB within a grey level; a zstd
+    build's depth.npy.zst too (datasets' webdataset reader undoes the .zst, then reads the .npy)."""
     import datasets
 
     from dpr_data.cards.card import write_card
 
-    for src in (shards_skip2, ms3_demos):
-        build = tmp_path / src.name
+    for k, src in enumerate((shards_skip2, ms3_demos, zstd_build)):
+        build = tmp_path / str(k) / src.name
         shutil.copytree(src, build)
         write_card(build)
         ref = list(ours(build, "train").values())

@@ -133,11 +133,13 @@ def kill_after_a_chunk(cmd: list[str]) -> None:
     """Run `cmd`, SIGKILLed right after its first scene chunk is staged (dpr_data/faults.py), workers and all."""
     proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env={**os.environ, "DPR_FAULT": "unit:1"})
-    assert proc.wait(timeout=300) == -signal.SIGKILL
     try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
+        assert proc.wait(timeout=300) == -signal.SIGKILL
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # its workers too (or all of it, had it not died)
+        except ProcessLookupError:
+            pass
 
 
 def test_resume_after_sigkill_equals_an_uninterrupted_build(sample_source, tmp_path):

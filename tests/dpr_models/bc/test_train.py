@@ -62,10 +62,10 @@ def test_killed_run_resumes_to_the_same_weights(run, demos, tmp_path):
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "dpr_models.cli", "bc", "--demos", str(demos), "--out", str(out), *FAST,
            "--eval-every", "0"]
-    # killed right after its first epoch is committed (dpr_data/faults.py; `last` is 00000 first), then resumed
-    assert subprocess.run(cmd, env={**os.environ, "DPR_FAULT": "checkpoint:2"}, capture_output=True,
+    # killed right after its first epoch (00000 of 2) is committed (dpr_data/faults.py), then resumed
+    assert subprocess.run(cmd, env={**os.environ, "DPR_FAULT": "checkpoint:1"}, capture_output=True,
                           timeout=600).returncode == -signal.SIGKILL
-    assert os.readlink(out / "checkpoints" / "last") == "00001"
+    assert os.readlink(out / "checkpoints" / "last") == "00000"
     assert main(["bc", "--demos", str(demos), "--out", str(out), *FAST, "--eval-every", "0", "--resume"]) == 0
     # the first run's weights after its 2 epochs (it evaluated, which draws no training randomness)
     a = load_file(str(run / "checkpoints" / "last" / "model.safetensors"))

@@ -170,11 +170,13 @@ def test_kill_mid_run_then_resume_matches_an_uninterrupted_run(ms3_demos, tmp_pa
     cmd = [sys.executable, "-m", "dpr_models.cli", "dapg", "--out", str(killed), *common]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
                             env={**os.environ, "DPR_FAULT": "checkpoint:3"})  # dpr_data/faults.py: 000000 first
-    assert proc.wait(timeout=600) == -signal.SIGKILL  # the trainer, right after its checkpoint 000002
     try:
-        os.killpg(proc.pid, signal.SIGKILL)  # and its env processes, as a machine that went down
-    except ProcessLookupError:
-        pass
+        assert proc.wait(timeout=600) == -signal.SIGKILL  # the trainer, right after its checkpoint 000002
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # and its env processes, as a machine that went down
+        except ProcessLookupError:
+            pass
     last = killed / "checkpoints" / "last"
     assert last.is_symlink() and "000002" <= os.readlink(last) < "000004", "not killed mid-run"
     for split in ("train", "val", "test"):
