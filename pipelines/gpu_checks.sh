@@ -2,7 +2,8 @@
 # The GPU checks of issues 4 and 5 as one prepared run (about 6 minutes on one H100/H200), for the `device`
 # tool: run `bash tools/device-wheels.sh` here first, then on the GPU machine, carrying .whl:
 #     bash pipelines/gpu_checks.sh        (results in $OUT, or ./gpu_out when OUT is unset)
-# 1. bench_loaders --device cuda: the device halves (PhotometricAugment, DeviceViews with nvjpeg) on the GPU
+# 1. bench_loaders --device cuda: the device halves (PhotometricAugment, DeviceViews with nvjpeg) on the GPU, with the
+#    depth as PNG and as zstd (depth.npy.zst: the CPU half of augment=device-decode then decodes only that)
 #    against the CPU loader, 224 and 112 px;
 # 2. bench_pretrain on cuda (bf16): instance / moco / pixcontrast / pixpro / dpr (and pri3d on 1 worker) samples/s at 112 and 224, with augment=device-decode;
 # 3. a short dpr pretraining run on cuda through dpr-train's code path, resumed once (bf16, checkpoints);
