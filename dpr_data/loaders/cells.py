@@ -13,6 +13,8 @@ pooled over it, and PixPro's cell size (for its distance threshold) is the strid
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 ENCODER_STRIDE = 32
@@ -28,12 +30,15 @@ def cell_centres(resolution: int, stride: int = ENCODER_STRIDE) -> np.ndarray:
     return (np.arange(feature_cells(resolution, stride)) * stride + 0.5) / resolution
 
 
+@lru_cache(maxsize=32)
 def cell_windows(resolution: int, stride: int = ENCODER_STRIDE) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi), each (F,): the span of each cell along one axis (stride wide around its centre, clipped to the
-    view), in normalised view coordinates."""
+    view), in normalised view coordinates. Computed once per (resolution, stride): read-only arrays."""
     c = cell_centres(resolution, stride)
     half = stride / 2 / resolution
-    return np.clip(c - half, 0.0, 1.0), np.clip(c + half, 0.0, 1.0)
+    lo, hi = np.clip(c - half, 0.0, 1.0), np.clip(c + half, 0.0, 1.0)
+    lo.flags.writeable = hi.flags.writeable = False
+    return lo, hi
 
 
 def window_edges(start: int, length: int, resolution: int, flip: bool = False,

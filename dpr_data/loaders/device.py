@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 def _window_edges(start: torch.Tensor, size: torch.Tensor, resolution: int, flip: torch.Tensor | None = None):
     """(B,) integer crop starts and sizes -> ((B, F), (B, F)) source-pixel spans [lo, hi) of each feature cell's
     window, in the view's cell order: cells.window_edges, batched (the same integers)."""
-    lo, hi = (torch.from_numpy(x).to(start.device)[None] for x in cell_windows(resolution))
+    lo, hi = (torch.tensor(x, device=start.device)[None] for x in cell_windows(resolution))
     n = size[:, None]
     a = torch.floor(lo * n.double() + 0.5).long()
     b = torch.minimum(torch.maximum(torch.floor(hi * n.double() + 0.5).long(), a + 1), n)
