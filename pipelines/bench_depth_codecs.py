@@ -82,6 +82,9 @@ def candidates():
     import numcodecs
     import zstandard
 
+    from dpr_data.shards.decode import decode_member
+    from dpr_data.shards.depth_codec import encode_depth
+
     zc1, zc3, zd = zstandard.ZstdCompressor(level=1), zstandard.ZstdCompressor(level=3), zstandard.ZstdDecompressor()
 
     def png(level):
@@ -109,6 +112,8 @@ def candidates():
                                                   lambda b, shape: np.load(io.BytesIO(zstandard.decompress(b)))),
         "zstd 3, .npy": (lambda a: zc3.compress(_npy(a)),
                          lambda b, shape: np.load(io.BytesIO(zstandard.decompress(b)))),
+        "dpr's depth.npy.zst (encode_depth / decode_member)": (
+            lambda a: encode_depth(a, "zstd")[1], lambda b, shape: decode_member("depth.npy.zst", b)),
         "zstd 1, byte planes": (lambda a: zc1.compress(_planes(a)), lambda b, shape: _unplanes(zd.decompress(b), shape)),
         "zstd 3, byte planes": (lambda a: zc3.compress(_planes(a)), lambda b, shape: _unplanes(zd.decompress(b), shape)),
         "zstd 1, row delta + planes": (

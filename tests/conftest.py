@@ -160,6 +160,16 @@ def shards_skip2(sample_source, tmp_path_factory) -> Path:
         source=sample_source, out=d / "shards", frame_skip=2, workers=1, progress=False))) / "shards"
 
 
+@pytest.fixture(scope="session")
+def zstd_skip2(sample_source, tmp_path_factory) -> Path:
+    """The sample built as shards_skip2 is, its depth as depth.npy.zst (--depth-codec zstd): read only."""
+    from dpr_data.scannet.build import build_scannet
+    from dpr_data.scannet.config import BuildScanNetConfig
+
+    return built_once(tmp_path_factory, "zstd-skip2", lambda d: build_scannet(BuildScanNetConfig(
+        source=sample_source, out=d / "shards", frame_skip=2, workers=1, depth_codec="zstd", progress=False))) / "shards"
+
+
 @pytest.fixture
 def source_copy(sample_source, tmp_path) -> Path:
     """A private copy of the sample source, for tests that damage it."""

@@ -16,6 +16,7 @@ Both hold the same uint16 values, bit for bit (tested).
 from __future__ import annotations
 
 import io
+import math
 
 import numpy as np
 
@@ -51,29 +52,47 @@ def encode_depth(depth: np.ndarray, codec: str) -> tuple[str, bytes]:
     raise ValueError(f"depth codec must be one of {', '.join(CODECS)}, got {codec!r}")
 
 
-_HEADERS: dict[bytes, tuple[np.dtype, tuple[int, ...], int]] = {}  # a build's frames share one .npy header
+_HEADERS: dict[bytes, tuple[np.dtype, tuple[int, ...], bool, int]] = {}  # a build's frames share one header
+
+
+def _header(data: bytes) -> tuple[np.dtype, tuple[int, ...], bool, int]:
+    """A .npy's (dtype, shape, fortran_order, data offset), read by numpy's own header parser; nothing is
+    allocated from it here."""
+    f = io.BytesIO(data)
+    try:
+        major, _ = np.lib.format.read_magic(f)
+        if major not in (1, 2):
+            raise ValueError(f"npy format version {major} is not read")
+        read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read(f)
+    except (ValueError, EOFError, SyntaxError) as e:
+        raise DepthCodecError("invalid npy inside: " + " ".join(str(e).split())[:200]) from None
+    if dtype.hasobject:
+        raise DepthCodecError(f"invalid npy inside: dtype {dtype} holds Python objects (never unpickled)")
+    return dtype, tuple(shape), bool(fortran), f.tell()
 
 
 def _npy(data: bytes) -> np.ndarray:
-    """A .npy's array without pickle, fast for a header seen before (np.load parses it anew each time)."""
-    end = 10 + int.from_bytes(data[8:10], "little") if data[:8] == b"\x93NUMPY\x01\x00" else -1
-    known = _HEADERS.get(data[:end]) if end > 0 else None
+    """A .npy's array, without pickle: its header parsed (once per distinct header), its length checked
+    against the header before anything is allocated, the data copied out (writable, as a PNG decode is)."""
+    end = 10 + int.from_bytes(data[8:10], "little") if data[:8] in (b"\x93NUMPY\x01\x00",) else -1
+    known = _HEADERS.get(data[:end]) if end > 10 else None
     if known is None:
-        try:
-            a = np.load(io.BytesIO(data), allow_pickle=False)
-        except (ValueError, EOFError, OSError) as e:
-            raise DepthCodecError(f"invalid npy inside: {e}") from None
-        if end > 0 and len(_HEADERS) < 64 and a.dtype != object:
-            _HEADERS[data[:end]] = (a.dtype, a.shape, end)
-        return a
-    dtype, shape, offset = known
-    if len(data) - offset != dtype.itemsize * int(np.prod(shape)):
-        raise DepthCodecError(f"invalid npy inside: {len(data) - offset} bytes of data for {dtype} {shape}")
-    return np.frombuffer(data, dtype, offset=offset).reshape(shape).copy()  # writable, as a PNG decode is
+        known = _header(data)
+        if end > 10 and known[3] == end and len(_HEADERS) < 64:
+            _HEADERS[data[:end]] = known
+    dtype, shape, fortran, offset = known
+    want = dtype.itemsize * math.prod(shape)  # exact: no overflow for a header claiming absurd sizes
+    if len(data) - offset != want:
+        raise DepthCodecError(f"invalid npy inside: {len(data) - offset} bytes of data, its header says {want} "
+                              f"({dtype} {shape})")
+    a = np.frombuffer(data, dtype, offset=offset)
+    return a.reshape(shape, order="F" if fortran else "C").copy(order="C")
 
 
 def decode_zstd_npy(data: bytes) -> np.ndarray:
-    """A `.npy.zst` member -> its array (read-only view of the decompressed bytes)."""
+    """A `.npy.zst` member -> its array: one zstd frame with its content size and checksum (as encode_depth
+    writes it; the checksum is verified), nothing after it, then the .npy (see _npy)."""
     import zstandard
 
     try:
@@ -82,9 +101,15 @@ def decode_zstd_npy(data: bytes) -> np.ndarray:
         if size == zstandard.CONTENTSIZE_UNKNOWN or size > MAX_DECODED_BYTES:
             raise DepthCodecError(f"zstd frame of {'unknown' if size == zstandard.CONTENTSIZE_UNKNOWN else size} "
                                   f"decoded bytes (at most {MAX_DECODED_BYTES} are read)")
-        raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=MAX_DECODED_BYTES)
+        if not params.has_checksum:
+            raise DepthCodecError("zstd frame without its content checksum (encode_depth writes one)")
+        d = zstandard.ZstdDecompressor().decompressobj()
+        raw = d.decompress(data)
+        if not d.eof or d.unused_data:
+            raise DepthCodecError("zstd frame " + ("cut short (truncated?)" if not d.eof else
+                                                   f"followed by {len(d.unused_data)} more bytes"))
     except zstandard.ZstdError as e:
-        raise DepthCodecError(f"undecodable zstd ({len(data)} bytes): {e}") from None
+        raise DepthCodecError(f"undecodable zstd ({len(data)} bytes): " + " ".join(str(e).split())) from None
     if len(raw) != size:
         raise DepthCodecError(f"zstd frame gave {len(raw)} bytes, its header says {size} (truncated?)")
     return _npy(raw)

@@ -23,12 +23,22 @@ from ..errors import OutputError, ShardError
 from ..storage import is_url
 from .manifest import MANIFEST_NAME, Manifest, read_manifest
 
+# Options added after builds were made, left out of a build's options while at their default (so earlier builds
+# still resume): an absent one is shown as its default.
+LATER_DEFAULTS = {"depth_codec": "png"}
+
 
 def config_diff(old: dict, new: dict) -> str:
     """The options that differ; one absent from a config shows as "(not set)" (collect-demos leaves cameras out
-    of a camera build's options, and the camera options out of a state-only one's)."""
+    of a camera build's options, and the camera options out of a state-only one's), or as its default for the
+    options of LATER_DEFAULTS."""
     keys = sorted(set(old) | set(new))
-    show = lambda d, k: repr(d[k]) if k in d else "(not set)"  # noqa: E731
+
+    def show(d: dict, k: str) -> str:
+        if k in d:
+            return repr(d[k])
+        return f"{LATER_DEFAULTS[k]!r} (the default)" if k in LATER_DEFAULTS else "(not set)"
+
     return ", ".join(f"{k}: {show(old, k)} -> {show(new, k)}" for k in keys if old.get(k, ...) != new.get(k, ...))
 
 

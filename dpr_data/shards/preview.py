@@ -58,7 +58,7 @@ def write_preview(out: str | os.PathLike, path: str | os.PathLike, samples: int 
             if n >= per_shard or len(rows) >= samples:
                 break
             tiles = [_tile(ext, decode_member(ext, data)) for ext, data in members.items()
-                     if ext in ("jpg", "png") or ext.endswith(".png")]
+                     if ext in ("jpg", "png") or ext.endswith(".png") or ext in DEPTH_MEMBERS]
             if not tiles:
                 continue
             h = tiles[0].shape[0]

@@ -13,6 +13,7 @@ import pytest
 from tests.conftest import FIXTURES, REPO
 
 
+@pytest.mark.slow  # 80-90 s, nearly all make-sample's rendering; `make demo` regenerates the cards it checks
 def test_checked_in_sample_cards_are_current(tmp_path):
     if not (FIXTURES / "maniskill2").is_dir():
         pytest.skip(f"fixtures missing: {FIXTURES}")

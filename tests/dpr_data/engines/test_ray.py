@@ -182,7 +182,7 @@ def test_an_address_that_answers_but_is_not_a_ray_head_is_one_line_at_once(ray_l
         silent.close()
 
 
-@pytest.mark.parametrize("after_s", [2.0, 4.0])
+@pytest.mark.parametrize("after_s", [3.0])  # measured there: Ray's agents starting, the leak's moment
 def test_ctrl_c_while_the_command_starts_its_own_ray_is_one_line_at_once_and_a_rerun_resumes(sample_source, tmp_path,
                                                                                               after_s):
     """A terminal's Ctrl-C (SIGINT to the whole group) while the command's local Ray is starting (raylet, GCS) or

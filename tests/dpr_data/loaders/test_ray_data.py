@@ -28,15 +28,8 @@ def same(a, b) -> bool:
 
 
 @pytest.fixture(scope="module")
-def zstd_build(sample_source, tmp_path_factory):
-    """The sample built as shards_skip2 is, depth as depth.npy.zst."""
-    from dpr_data.scannet.build import build_scannet
-    from dpr_data.scannet.config import BuildScanNetConfig
-
-    out = tmp_path_factory.mktemp("zstd") / "shards"
-    build_scannet(BuildScanNetConfig(source=sample_source, out=out, frame_skip=2, workers=1, depth_codec="zstd",
-                                     progress=False))
-    return out
+def zstd_build(zstd_skip2):
+    return zstd_skip2
 
 
 def test_ray_dataset_rows_equal_our_decoding(ray_local, shards_skip2, ms3_demos, zstd_build):

@@ -55,18 +55,29 @@ def _npy(a) -> bytes:
 def test_a_damaged_or_foreign_zstd_member_is_one_clean_line():
     _, good = encode_depth(np.arange(240 * 320, dtype=np.uint16).reshape(240, 320) % 5000, "zstd")
     c = zstandard.ZstdCompressor()
+    zc = zstandard.ZstdCompressor(write_checksum=True)
+    def header(text: bytes, major: int = 1) -> bytes:  # a .npy header of our own making
+        return np.lib.format.magic(major, 0) + text.ljust(117) + b"\n"
+
     cases = {
         "truncated": good[: len(good) // 2],
         "flipped": good[:20] + bytes([good[20] ^ 0xFF]) + good[21:],
         "not zstd": b"\x89PNG\r\n\x1a\n" + good[8:],
         "empty": b"",
-        "float32 inside": c.compress(_npy(np.zeros((4, 4), np.float32))),
-        "3-D inside": c.compress(_npy(np.zeros((2, 4, 4), np.uint16))),
-        "not npy inside": c.compress(b"hello world" * 10),
-        "object array inside (would need pickle)": c.compress(
-            np.lib.format.magic(1, 0) + b"{'descr': '|O', 'fortran_order': False, 'shape': (1,), }".ljust(117) + b"\n"
-            + b"\x00" * 8),
-        "size unknown": zstandard.ZstdCompressor(write_content_size=False).compress(_npy(np.zeros((4, 4), np.uint16))),
+        "no checksum": c.compress(_npy(np.zeros((4, 4), np.uint16))),
+        "size unknown": zstandard.ZstdCompressor(write_content_size=False, write_checksum=True).compress(
+            _npy(np.zeros((4, 4), np.uint16))),
+        "two frames": good + good,
+        "float32 inside": zc.compress(_npy(np.zeros((4, 4), np.float32))),
+        "3-D inside": zc.compress(_npy(np.zeros((2, 4, 4), np.uint16))),
+        "not npy inside": zc.compress(b"hello world" * 10),
+        "object array inside (would need pickle)": zc.compress(
+            header(b"{'descr': '|O', 'fortran_order': False, 'shape': (1,), }") + b"\x00" * 8),
+        "a header claiming 182 TiB": zc.compress(
+            header(b"{'descr': '<u2', 'fortran_order': False, 'shape': (10000000, 10000000), }") + b"\x00" * 8),
+        "trailing bytes after the data": zc.compress(_npy(np.zeros((4, 4), np.uint16)) + b"xx"),
+        "a header past numpy's limit": zc.compress(np.lib.format.magic(2, 0) + (20000).to_bytes(4, "little")
+                                                   + b" " * 20000),
     }
     for name, data in cases.items():
         with pytest.raises(DecodeError) as e:
@@ -78,15 +89,20 @@ def test_a_damaged_or_foreign_zstd_member_is_one_clean_line():
         decode_member("depth.npy.zst", bomb)
 
 
+def test_a_fortran_order_npy_from_another_writer_decodes_right_every_time():
+    depth = np.arange(6 * 4, dtype=np.uint16).reshape(6, 4)
+    f = io.BytesIO()
+    np.lib.format.write_array(f, np.asfortranarray(depth), allow_pickle=False)
+    assert b"'fortran_order': True" in f.getvalue()
+    data = zstandard.ZstdCompressor(write_checksum=True).compress(f.getvalue())
+    for _ in range(3):  # the header cached after the first: the same array each time
+        assert np.array_equal(decode_member("depth.npy.zst", data), depth)
+
+
 @pytest.fixture(scope="module")
-def builds(sample_source, tmp_path_factory):
-    out = {}
-    for codec in CODECS:
-        d = tmp_path_factory.mktemp(f"build-{codec}") / "shards"
-        build_scannet(BuildScanNetConfig(source=sample_source, out=d, frame_skip=2, workers=1, depth_codec=codec,
-                                         progress=False))
-        out[codec] = d
-    return out
+def builds(shards_skip2, zstd_skip2):
+    """The same frames built with each coding (the session's shared builds: read only)."""
+    return {"png": shards_skip2, "zstd": zstd_skip2}
 
 
 def _depth_members(out):
@@ -113,7 +129,10 @@ def test_a_zstd_build_holds_the_png_builds_depth_and_every_reader_takes_it(build
         r = verify(out)
         assert r.ok, (codec, r.problems)
         write_preview(out, tmp_path / f"{codec}.png")
-        assert (tmp_path / f"{codec}.png").stat().st_size > 0
+    import cv2
+
+    a, b = (cv2.imread(str(tmp_path / f"{c}.png")) for c in CODECS)  # the depth tiles drawn from either coding
+    assert a is not None and np.array_equal(a, b)
     # the same seed gives the same batches from either build: the depth decodes to the same values
     a, b = (next(iter(pretrain_loader(builds[c], "train", batch_size=4, resolution=64, seed=3))) for c in CODECS)
     for k in a:
@@ -152,12 +171,17 @@ def test_the_card_of_a_zstd_build_names_its_depth_member_and_passes_its_check(bu
 def test_a_resume_with_another_coding_is_refused_by_name(builds, sample_source, tmp_path):
     out = tmp_path / "shards"
     shutil.copytree(builds["png"], out)
-    with pytest.raises(DprDataError, match="depth_codec: \\(not set\\) -> 'zstd'"):
+    with pytest.raises(DprDataError, match="depth_codec: 'png' \\(the default\\) -> 'zstd'"):
         build_scannet(BuildScanNetConfig(source=sample_source, out=out, frame_skip=2, workers=1, depth_codec="zstd",
                                          progress=False))
     # nothing written changed, and the same options still resume (up to date)
     r = build_scannet(BuildScanNetConfig(source=sample_source, out=out, frame_skip=2, workers=1, progress=False))
     assert r.ok
+    # and the other way: a zstd build resumed without the option
+    out = tmp_path / "zstd"
+    shutil.copytree(builds["zstd"], out)
+    with pytest.raises(DprDataError, match="depth_codec: 'zstd' -> 'png' \\(the default\\)"):
+        build_scannet(BuildScanNetConfig(source=sample_source, out=out, frame_skip=2, workers=1, progress=False))
 
 
 def test_a_cut_zstd_member_in_a_shard_is_skipped_and_counted_by_the_loader(builds, tmp_path):
