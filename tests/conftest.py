@@ -266,6 +266,23 @@ def interruptible(cmd, **kw):
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL), **kw)
 
 
+def killed_at(cmd, fault: str, timeout_s: float = 600) -> None:
+    """Run `cmd` with DPR_FAULT=`fault` (dpr_data/faults.py): it must die by SIGKILL at that point; what it started
+    (workers, env processes) goes with it, as on a machine that went down."""
+    import signal
+    import subprocess
+
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env={**os.environ, "DPR_FAULT": fault})
+    try:
+        assert proc.wait(timeout=timeout_s) == -signal.SIGKILL, f"{cmd[:4]}: not killed at {fault}"
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def ctrl_c(proc, deadline_s: float = 60) -> tuple[int, list[str], list[int]]:
     """Send SIGINT to the process group of `proc` (started with start_new_session=True and stderr=PIPE, text), as a
     terminal's Ctrl-C does: (exit code, stderr lines, pids of the group still alive afterwards, zombies aside)."""

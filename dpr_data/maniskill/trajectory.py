@@ -17,9 +17,8 @@ import cv2
 import numpy as np
 
 from ..errors import SourceError
+from ..shards.depth_codec import PNG_COMPRESSION  # the builders' one zlib level
 from .observations import flatten, group_slices
-
-PNG_COMPRESSION = 1
 
 
 def check_finite(values: np.ndarray, what: str, where: str) -> None:

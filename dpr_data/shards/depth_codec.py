@@ -75,7 +75,7 @@ def _header(data: bytes) -> tuple[np.dtype, tuple[int, ...], bool, int]:
 def _npy(data: bytes) -> np.ndarray:
     """A .npy's array, without pickle: its header parsed (once per distinct header), its length checked
     against the header before anything is allocated, the data copied out (writable, as a PNG decode is)."""
-    end = 10 + int.from_bytes(data[8:10], "little") if data[:8] in (b"\x93NUMPY\x01\x00",) else -1
+    end = 10 + int.from_bytes(data[8:10], "little") if data[:8] == b"\x93NUMPY\x01\x00" else -1
     known = _HEADERS.get(data[:end]) if end > 10 else None
     if known is None:
         known = _header(data)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -24,7 +23,7 @@ from dpr_data.scannet.sens import SensReader
 from dpr_data.scannet.splits import keep_fraction
 from dpr_data.shards.manifest import read_manifest
 from dpr_data.shards.verify import verify
-from tests.conftest import tree_bytes
+from tests.conftest import killed_at, tree_bytes
 
 
 def cfg(src, out, **kw) -> BuildScanNetConfig:
@@ -129,26 +128,13 @@ def test_rerun_is_up_to_date_and_repairs_a_damaged_shard(sample_source, tmp_path
     assert tree_bytes(out) == before
 
 
-def kill_after_a_chunk(cmd: list[str]) -> None:
-    """Run `cmd`, SIGKILLed right after its first scene chunk is staged (dpr_data/faults.py), workers and all."""
-    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            env={**os.environ, "DPR_FAULT": "unit:1"})
-    try:
-        assert proc.wait(timeout=300) == -signal.SIGKILL
-    finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)  # its workers too (or all of it, had it not died)
-        except ProcessLookupError:
-            pass
-
-
 def test_resume_after_sigkill_equals_an_uninterrupted_build(sample_source, tmp_path):
     ref = tmp_path / "ref"
     build_scannet(cfg(sample_source, ref, frame_skip=1, shard_max_samples=8))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "dpr_data.cli", "build-scannet", str(sample_source), str(out), "--frame-skip", "1",
            "--shard-max-samples", "8", "--workers", "1", "--no-progress"]
-    kill_after_a_chunk(cmd)
+    killed_at(cmd, "unit:1", 300)  # right after its first scene chunk is staged
     assert not read_manifest(out).complete, "the build finished before it could be killed"
     for p in out.rglob("*.tar"):
         assert not p.name.startswith("."), p  # no partial shard under a final name
@@ -286,7 +272,7 @@ def test_a_failed_or_killed_overwrite_leaves_the_previous_build_byte_identical(s
     cmd = [sys.executable, "-m", "dpr_data.cli", "build-scannet", str(source_copy), str(out), "--frame-skip", "1",
            "--shard-max-samples", "8", "--workers", "1", "--no-progress", "--overwrite"]
     stage = out / ".overwrite"
-    kill_after_a_chunk(cmd)
+    killed_at(cmd, "unit:1", 300)  # right after its first scene chunk is staged
     assert stage.is_dir(), "the build finished before it could be killed"
     assert tree_bytes(out) == before
     subprocess.run(cmd, check=True)

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -16,6 +14,7 @@ import torch
 from safetensors.torch import load_file
 
 from dpr_models.cli import main
+from tests.conftest import killed_at
 
 from .conftest import RUN, TINY, rows
 
@@ -168,15 +167,7 @@ def test_kill_mid_run_then_resume_matches_an_uninterrupted_run(ms3_demos, tmp_pa
         torch.set_num_threads(threads)
     killed = tmp_path / "killed"
     cmd = [sys.executable, "-m", "dpr_models.cli", "dapg", "--out", str(killed), *common]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-                            env={**os.environ, "DPR_FAULT": "checkpoint:3"})  # dpr_data/faults.py: 000000 first
-    try:
-        assert proc.wait(timeout=600) == -signal.SIGKILL  # the trainer, right after its checkpoint 000002
-    finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)  # and its env processes, as a machine that went down
-        except ProcessLookupError:
-            pass
+    killed_at(cmd, "checkpoint:3")  # the trainer and its env processes, right after checkpoint 000002 (000000 first)
     last = killed / "checkpoints" / "last"
     assert last.is_symlink() and "000002" <= os.readlink(last) < "000004", "not killed mid-run"
     for split in ("train", "val", "test"):
