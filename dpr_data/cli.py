@@ -16,7 +16,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Union
+from typing import Annotated, Literal, Union
 
 from tyro.conf import Positional, subcommand
 
@@ -38,6 +38,9 @@ class MakeSample:
     """Frames per scene."""
     seed: int = 0
     """Seed of the procedural scenes."""
+    depth_noise: Literal["none", "sensor"] = "none"
+    """Depth as rendered (smooth planes), or with a structured-light sensor's noise (axial noise growing with
+    depth, inverse-depth quantisation, no reading at depth edges, 2% dropped), as real scans have."""
 
 
 @dataclass(frozen=True)
@@ -108,7 +111,7 @@ def run(cmd) -> int:
     if isinstance(cmd, MakeSample):
         from .scannet.sample import make_sample
 
-        scenes = make_sample(cmd.dir, frames=cmd.frames, seed=cmd.seed)
+        scenes = make_sample(cmd.dir, frames=cmd.frames, seed=cmd.seed, depth_noise=cmd.depth_noise)
         print(f"wrote {len(scenes)} scenes to {cmd.dir}: {', '.join(scenes)}")
         return 0
     if isinstance(cmd, BuildScanNetConfig):

@@ -7,10 +7,8 @@ rendered (smooth planes: the sample's ray caster) and with sensor-like noise add
 depth, whose noise PNG compresses badly, is what users build. One core, one process, every candidate over the
 same frames in this one run; each decode is checked bit for bit against the frame.
 
-Sensor-like noise (a Kinect/Structure-class structured-light model): axial noise of standard deviation
-0.0012 + 0.0019 (z - 0.4)^2 metres (Nguyen, Izadi and Lovell, 3DIMPVT 2012), quantised in inverse depth by
-2.85e-3 per metre (a step of 2.85 mm at 1 m, 25 mm at 3 m), no reading where depth jumps by more than 10 cm
-between neighbours, and 2% of pixels dropped at random.
+Sensor-like noise: dpr_data.scannet.sample.sensor_noise (what `dpr-data make-sample --depth-noise sensor`
+renders), a Kinect/Structure-class structured-light model, applied to the built 320x240 frames.
 
 Candidates: PNG through OpenCV (zlib level 1, the builder's, and 3); zstd (python-zstandard) over the raw
 bytes, over a .npy (its header names shape and dtype), over the bytes split into high and low planes, and over the row-wise difference split so; Blosc2 (its
@@ -34,25 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_loaders import make_shards, shard_urls  # noqa: E402
 from tables import print_table  # noqa: E402
 
-
-def sensor_noise(mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """`mm` (uint16 millimetres, 0 invalid) as a structured-light sensor would read it (the module doc)."""
-    z = mm.astype(np.float64) / 1000.0
-    valid = mm > 0
-    sigma = 0.0012 + 0.0019 * (z - 0.4) ** 2
-    z = z + rng.standard_normal(z.shape) * sigma
-    q = 2.85e-3
-    with np.errstate(divide="ignore", invalid="ignore"):
-        z = 1.0 / (np.round((1.0 / z) / q) * q)
-    jump = np.zeros_like(valid)
-    dz = np.abs(np.diff(mm.astype(np.int32), axis=1)) > 100
-    jump[:, 1:] |= dz
-    jump[:, :-1] |= dz
-    dy = np.abs(np.diff(mm.astype(np.int32), axis=0)) > 100
-    jump[1:] |= dy
-    jump[:-1] |= dy
-    keep = valid & ~jump & (rng.random(z.shape) >= 0.02) & np.isfinite(z) & (z > 0) & (z < 65.535)
-    return np.where(keep, np.rint(z * 1000.0), 0).astype(np.uint16)
+from dpr_data.scannet.sample import sensor_noise  # noqa: E402
 
 
 def load_depth(frames: int, work: Path) -> list[np.ndarray]:

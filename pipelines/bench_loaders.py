@@ -8,7 +8,10 @@ with --depth-codec zstd (depth.npy.zst). All run in this process, one core, over
 - dpr: `pretrain_loader` (num_workers=0): two augmented views, boxes, pooled depth, collated;
 - naive: `webdataset.WebDataset(...).decode("torchrgb")` (its default handlers; depth comes out 8-bit) and per-sample
   torchvision transforms for the two views (the BYOL recipe), collated by torch's default_collate.
-Targets (issue 4): dpr >= 70% of the floor, >= 2x the naive pipeline. Also: augment="device" (the CPU does the
+Targets: dpr >= 70% of the floor, >= 2x the naive pipeline; on depth with sensor-like noise (make-sample
+--depth-noise sensor) and zstd depth, the default transform >= 1.0x the PNG decode floor at 112 px and >= 0.8x
+at 224 px: those rows are measured in turn, a batch at a time (`interleaved`), so the machine's drift falls on
+all of them alike. Also: augment="device" (the CPU does the
 geometry; colour jitter, blur, solarize and normalising run batched in torch on the training device),
 augment="device-decode" (the CPU decodes only the depth PNG; JPEG decode, crops, depth pooling and the photometric
 half run on the device: nvjpeg with --device cuda) and 2 workers.
@@ -28,18 +31,20 @@ from tables import print_table  # noqa: E402
 HERE = Path(__file__).resolve().parent
 
 
-def make_shards(work: Path, frames: int, depth_codec: str = "png") -> Path:
+def make_shards(work: Path, frames: int, depth_codec: str = "png", depth_noise: str = "none") -> Path:
     from dpr_data.scannet.build import build_scannet
     from dpr_data.scannet.config import BuildScanNetConfig
     from dpr_data.scannet.sample import make_sample
 
-    out = work / (f"shards-{frames}" if depth_codec == "png" else f"shards-{frames}-{depth_codec}")
+    noise = "" if depth_noise == "none" else f"-{depth_noise}"
+    out = work / (f"shards-{frames}{noise}" if depth_codec == "png" else f"shards-{frames}{noise}-{depth_codec}")
     if (out / "manifest.json").exists():
         return out
-    src = work / f"source-{frames}"
+    src = work / f"source-{frames}{noise}"
     if not (src / "scans").is_dir():
         shutil.rmtree(src, ignore_errors=True)
-        make_sample(src, frames=frames, scenes={"scene0000_00": "train", "scene0001_00": "train"}, unique_frames=40)
+        make_sample(src, frames=frames, scenes={"scene0000_00": "train", "scene0001_00": "train"}, unique_frames=40,
+                    depth_noise=depth_noise)
     build_scannet(BuildScanNetConfig(source=src, out=out, frame_skip=1, max_invalid_depth=1.0, depth_codec=depth_codec,
                                      progress=False))
     return out
@@ -69,6 +74,70 @@ def floor(out: Path, n: int) -> float:
             if k == n:
                 return k / (time.perf_counter() - t)
     return k / (time.perf_counter() - t)
+
+
+def depth_bytes(*outs: Path) -> str:
+    """Mean bytes of the depth member per frame of each build (its coding named)."""
+    from dpr_data.shards.depth_codec import depth_member
+    from dpr_data.shards.writer import iter_tar_samples
+
+    parts = []
+    for out in outs:
+        sizes = [len(m[depth_member(m)]) for url in shard_urls(out) for _, m in iter_tar_samples(url)]
+        ext = depth_member(next(iter_tar_samples(shard_urls(out)[0]))[1])
+        parts.append(f"{ext} {sum(sizes) / len(sizes) / 1000:.1f} KB")
+    return ", ".join(parts)
+
+
+def floor_chunks(out: Path, chunk: int):
+    """The decode floor as a generator: each next() decodes `chunk` more samples (JPEG + depth member), in a loop."""
+    import cv2
+
+    from dpr_data.shards.decode import decode_member
+    from dpr_data.shards.depth_codec import depth_member
+    from dpr_data.shards.writer import iter_tar_samples
+
+    cv2.setNumThreads(1)
+    k = 0
+    while True:
+        for url in shard_urls(out):
+            for _, m in iter_tar_samples(url):
+                decode_member("jpg", m["jpg"])
+                ext = depth_member(m)
+                decode_member(ext, m[ext])
+                k += 1
+                if k % chunk == 0:
+                    yield chunk
+
+
+def loader_chunks(out: Path, resolution: int, batch: int, normalize: bool = True, color: str = "twist"):
+    """dpr's pretrain_loader (one process) as a generator: each next() makes one more batch, epoch after epoch."""
+    import cv2
+    import torch
+
+    from dpr_data.loaders import pretrain_loader
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+    L = pretrain_loader(out, "train", batch_size=batch, resolution=resolution, normalize=normalize, color=color)
+    while True:
+        for b in L:
+            yield len(b["key"])
+
+
+def interleaved(pipelines: dict, n: int) -> dict[str, float]:
+    """samples/s of each pipeline (name -> generator of chunk sizes), run in turn a chunk at a time until each
+    has done n samples: a machine that slows down or speeds up does so for all of them alike."""
+    done = {k: 0 for k in pipelines}
+    secs = {k: 0.0 for k in pipelines}
+    for g in pipelines.values():  # warm: imports, page cache, the first batch's set-up
+        next(g)
+    while min(done.values()) < n:
+        for k, g in pipelines.items():
+            t = time.perf_counter()
+            done[k] += next(g)
+            secs[k] += time.perf_counter() - t
+    return {k: done[k] / secs[k] for k in pipelines}
 
 
 def ours(out: Path, n: int, resolution: int, batch: int, workers: int, augment: str = "loader",
@@ -162,6 +231,12 @@ def main() -> None:
         "w2u8": ("dpr pretrain_loader normalize=False, 2 workers", ours(out, n, r, b, 2, normalize=False)),
         "w2dev": ("dpr pretrain_loader augment=device, 2 workers", ours(out, n, r, b, 2, "device")),
     }
+    noisy, noisy_z = make_shards(a.work, a.frames, "png", "sensor"), make_shards(a.work, a.frames, "zstd", "sensor")
+    targets = interleaved({
+        "floor": floor_chunks(noisy, b), "z": loader_chunks(noisy_z, r, b), "zu8": loader_chunks(noisy_z, r, b, False),
+        "zhsv": loader_chunks(noisy_z, r, b, color="hsv"), "png": loader_chunks(noisy, r, b),
+        "sfloor": floor_chunks(out, b), "sz": loader_chunks(zst, r, b),
+    }, 3 * n)
     base = rows["dpr"][1]
     print(f"{n} samples of 320x240, two {r}px views each, batch {b}")
     print_table(["pipeline", "samples/s", "dpr / this"], [[name, f"{sps:.1f}", f"{base / sps:.2f}x"]
@@ -169,6 +244,19 @@ def main() -> None:
     pct = {k: f"{100 * v[1] / rows['floor'][1]:.0f}%" for k, v in rows.items()}
     print(f"of the (PNG) decode floor: zstd depth: dpr {pct['z']}, uint8 views {pct['zu8']}, augment=device-decode "
           f"{pct['zdd']}; one core at {rows['z'][1]:.0f} pairs/s beside the 625/core one H100 needs")
+    t, fl, sfl = targets, targets["floor"], targets["sfloor"]
+    print(f"\nTargets, one core, {r}px, measured in turn batch by batch ({3 * n} samples each):")
+    print_table(["pipeline", "samples/s", "of its floor"], [
+        ["decode floor, sensor-like depth (JPEG + depth PNG)", f"{fl:.1f}", "1.00x"],
+        ["dpr pretrain_loader, zstd depth (the default transform)", f"{t['z']:.1f}", f"{t['z'] / fl:.2f}x"],
+        ["  normalize=False (uint8 views: what dpr-train pretrain uses)", f"{t['zu8']:.1f}", f"{t['zu8'] / fl:.2f}x"],
+        ["  color=hsv (torchvision's clamped steps)", f"{t['zhsv']:.1f}", f"{t['zhsv'] / fl:.2f}x"],
+        ["dpr pretrain_loader, PNG depth", f"{t['png']:.1f}", f"{t['png'] / fl:.2f}x"],
+        ["decode floor, smooth depth (the sample as rendered)", f"{sfl:.1f}", "1.00x"],
+        ["dpr pretrain_loader, zstd depth, smooth", f"{t['sz']:.1f}", f"{t['sz'] / sfl:.2f}x"],
+    ])
+    print(f"one core at {t['z']:.0f} pairs/s (sensor-like depth, zstd) beside the 625/core one H100 needs; "
+          f"depth bytes per frame: {depth_bytes(noisy, noisy_z)}")
     print(f"of the decode floor: dpr {pct['dpr']}, uint8 views {pct['u8']}, augment=device {pct['dev']}, "
           f"augment=device-decode {pct['dd']} (their device halves then run batched on the GPU); "
           f"{base / rows['naive'][1]:.2f}x the naive pipeline")

@@ -5,7 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PIP=".venv/bin/python -m pip"
-names=(webdataset braceexpand tyro docstring-parser typeguard pydantic pydantic-core annotated-types typing-inspection zstandard)
+names=(webdataset braceexpand tyro docstring-parser typeguard pydantic pydantic-core annotated-types typing-inspection zstandard simplejpeg)
 specs=()
 for n in "${names[@]}"; do
   v=$($PIP show "$n" 2>/dev/null | sed -n 's/^Version: //p')

@@ -5,8 +5,9 @@ depth; each view comes as uint8 with its drawn parameters (`aug1`, `aug2`: see p
 
     batch = PhotometricAugment()(batch)      # view1/view2 -> float32, ImageNet-normalised, on their device
 
-applies colour jitter (brightness, contrast, saturation, hue through HSV), grayscale, Gaussian blur and
-solarize exactly as the loader-side path orders them. Move the batch to the GPU first to run it there.
+applies colour jitter (brightness, contrast, saturation and hue: one colour matrix per view, or torchvision's
+clamped steps with hue through HSV, as each view's `hsv` parameter says), grayscale, Gaussian blur and solarize
+exactly as the loader-side path orders them. Move the batch to the GPU first to run it there.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .pretrain import MEAN, STD, blur_kernel_size
+from .pretrain import GRAY, MEAN, RGB_OF_YIQ, STD, YIQ, blur_kernel_size
 
 
 def _gray(x: torch.Tensor) -> torch.Tensor:
@@ -54,18 +55,38 @@ def _blur(x: torch.Tensor, sigma: torch.Tensor, k: int) -> torch.Tensor:
     return y.reshape(B, C, H, W)
 
 
-def photometric(views: torch.Tensor, aug: torch.Tensor) -> torch.Tensor:
-    """(B, 3, R, R) uint8 views and (B, 9) parameters -> float32, ImageNet-normalised."""
-    x = views.float() / 255.0
-    aug = aug.to(x.device, x.dtype)
-    jit, b, c, s, h, gray, blur, sigma, sol = aug.unbind(1)
+def _twist(x: torch.Tensor, b: torch.Tensor, c: torch.Tensor, s: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+    """pretrain.twist_matrix, batched: (B, 3, H, W) in [0, 1] -> the colour-jittered views, clamped once."""
+    t = -2.0 * torch.pi * h.double()
+    cos, sin = torch.cos(t) * s.double(), torch.sin(t) * s.double()
+    m = torch.zeros(len(x), 3, 3, dtype=torch.float64, device=x.device)
+    m[:, 0, 0] = 1.0
+    m[:, 1, 1], m[:, 1, 2], m[:, 2, 1], m[:, 2, 2] = cos, -sin, sin, cos
+    yiq, rgb = (torch.as_tensor(a, device=x.device) for a in (YIQ, RGB_OF_YIQ))
+    mat = ((b * c).double().view(-1, 1, 1) * (rgb @ m @ yiq)).to(x.dtype)
+    off = (1.0 - c) * b * (x.mean((2, 3)) @ torch.as_tensor(GRAY, device=x.device, dtype=x.dtype))
+    return (torch.einsum("bij,bjhw->bihw", mat, x) + off.view(-1, 1, 1, 1)).clamp(0, 1)
+
+
+def _hsv_steps(x: torch.Tensor, b: torch.Tensor, c: torch.Tensor, s: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
     col = lambda v: v.view(-1, 1, 1, 1)  # noqa: E731
     y = (x * col(b)).clamp(0, 1)
     m = _gray(y).mean((2, 3), keepdim=True)
     y = ((y - m) * col(c) + m).clamp(0, 1)
     g = _gray(y)
     y = (g + (y - g) * col(s)).clamp(0, 1)
-    y = _hue_shift(y, h)
+    return _hue_shift(y, h)
+
+
+def photometric(views: torch.Tensor, aug: torch.Tensor) -> torch.Tensor:
+    """(B, 3, R, R) uint8 views and (B, 10) parameters (pretrain.AUG_FIELDS) -> float32, ImageNet-normalised."""
+    x = views.float() / 255.0
+    aug = aug.to(x.device, x.dtype)
+    jit, b, c, s, h, gray, blur, sigma, sol, hsv = aug.unbind(1)
+    col = lambda v: v.view(-1, 1, 1, 1)  # noqa: E731
+    y = _twist(x, b, c, s, h)
+    if (hsv > 0.5).any():
+        y = torch.where(col(hsv) > 0.5, _hsv_steps(x, b, c, s, h), y)
     x = torch.where(col(jit) > 0.5, y, x)
     x = torch.where(col(gray) > 0.5, _gray(x).expand_as(x), x)
     if (blur > 0.5).any():

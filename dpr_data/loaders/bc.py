@@ -33,7 +33,7 @@ from ..errors import DprDataError
 from ..shards.decode import DecodeError, decode_member
 from ..shards.manifest import STATE_ONLY, state_only
 from .features import FeatureTable
-from .pretrain import MEAN, STD
+from .pretrain import MEAN, STD, planes
 from .root import ShardRoot
 from .stream import ShardLoader
 
@@ -115,7 +115,7 @@ class BCTransform:
             d = np.clip(np.concatenate(d, axis=0).astype(np.float32) / (1000.0 * DEPTH_RANGE_M), 0.0, 1.0)
             img = np.concatenate([img, ((d - 0.5) / 0.25)[..., None]], axis=2)
         proprio, goal = self.normalized_state(flat_proprio, goal)
-        return {"images": np.ascontiguousarray(img.transpose(2, 0, 1)), "proprio": proprio, "goal": goal}
+        return {"images": planes(img), "proprio": proprio, "goal": goal}
 
     def normalized_state(self, flat_proprio: np.ndarray, goal: np.ndarray) -> tuple[dict, np.ndarray]:
         """Flat proprio (D,) and goal (g,) -> ({group: (d,)}, (g,)) float32, standardised with the stats."""

@@ -46,10 +46,27 @@ def window_edges(start: int, length: int, resolution: int, flip: bool = False,
     """Integer source-pixel spans [lo, hi) of each cell of a crop [start, start + length) resized to `resolution`
     (and mirrored after, if `flip`: then cell j spans the mirror image of cell j's span, exactly), in the view's
     cell order; each at least one pixel wide."""
+    a, b = _spans(int(length), resolution, bool(flip), stride)
+    return start + a, start + b
+
+
+@lru_cache(maxsize=4096)
+def _spans(length: int, resolution: int, flip: bool, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """window_edges of a crop starting at 0 (cached: a frame has only so many crop lengths); read-only."""
     lo, hi = cell_windows(resolution, stride)
     a = np.floor(lo * length + 0.5).astype(np.int64)
     b = np.minimum(np.maximum(np.floor(hi * length + 0.5).astype(np.int64), a + 1), length)
     a = np.minimum(a, b - 1)
     if flip:
         a, b = length - b, length - a
-    return start + a, start + b
+    a.flags.writeable = b.flags.writeable = False
+    return a, b
+
+
+@lru_cache(maxsize=4096)
+def window_corners(length: int, resolution: int, flip: bool = False, stride: int = ENCODER_STRIDE) -> np.ndarray:
+    """(2F,) the window_edges of a crop starting at 0, lo then hi: the rows (or columns) of a summed-area table
+    that every cell's corners lie on (cached; read-only)."""
+    a = np.concatenate(_spans(int(length), resolution, bool(flip), stride))
+    a.flags.writeable = False
+    return a

@@ -96,7 +96,7 @@ def measure_stages(cfg: BenchLoader) -> dict[str, float]:
     if isinstance(transform, PretrainTransform):
         stages = Stages()
         transform = PretrainTransform(transform.resolution, transform.scale, transform.augment, transform.normalize,
-                                      stages)
+                                      stages, color=transform.color)
     rng = np.random.default_rng(0)
     want = cfg.batch_size * min(cfg.batches, 5)
     times = {k: 0.0 for k in (PRETRAIN_STAGES if stages is not None else BC_STAGES)}

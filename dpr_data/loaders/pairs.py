@@ -27,7 +27,7 @@ import logging
 import multiprocessing
 import os
 import tarfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -39,9 +39,9 @@ from ..shards.decode import DecodeError, decode_member, frame_members
 from ..shards.manifest import SplitRecord
 from .cells import ENCODER_STRIDE, feature_cells
 from .plan import ShardSpan
-from .pretrain import VIEW1, VIEW2, augment_view
+from .pretrain import COLOR_MODES, VIEW1, VIEW2, augment_view
 from .root import ShardRoot, check_complete, check_kind
-from .stream import MAKE_UP_PASSES, dist_info, iter_span, resume_position
+from .stream import MAKE_UP_PASSES, dist_info, iter_span, one_thread_workers, resume_position
 
 log = logging.getLogger(__name__)
 MATCH_STRIDE = 4  # correspondences from every 4th pixel of frame a in x and y: ~19K points of a 640x480 frame
@@ -292,8 +292,8 @@ class _PairStream(IterableDataset):
         T1, T2 = (np.asarray(m["camera_to_world"], np.float64).reshape(4, 4) for m in (m1, m2))
         p1, p2 = correspondences(dm1, K1, T1, dm2, K2, T2, l.max_depth_error, stride=s)
         geo1, geo2 = [], []
-        v1 = augment_view(rgb1, None, VIEW1, l.resolution, rng, l.scale, normalize=l.normalize, geometry=geo1)
-        v2 = augment_view(rgb2, None, VIEW2, l.resolution, rng, l.scale, normalize=l.normalize, geometry=geo2)
+        v1 = augment_view(rgb1, None, l.views[0], l.resolution, rng, l.scale, normalize=l.normalize, geometry=geo1)
+        v2 = augment_view(rgb2, None, l.views[1], l.resolution, rng, l.scale, normalize=l.normalize, geometry=geo2)
         return {"view1": v1["view"], "view2": v2["view"], "coords1": v1["coords"], "coords2": v2["coords"],
                 "cell_match": match_cells(p1, p2, geo1[0], geo2[0], l.resolution),
                 "overlap": np.float32(len(p1) * s * s / d1.size),
@@ -355,11 +355,14 @@ class PairLoader:
     def __init__(self, path: str | os.PathLike, split: str = "train", *, batch_size: int, resolution: int = 224,
                  seed: int = 0, num_workers: int = 0, overlap: tuple[float, float] = (0.3, 0.7),
                  max_depth_error: float = 0.05, scale=(0.08, 1.0), normalize: bool = True, rank: int | None = None,
-                 world_size: int | None = None, **dataloader_kwargs):
+                 world_size: int | None = None, color: str = "twist", **dataloader_kwargs):
         if batch_size < 1:
             raise ValueError(f"batch size must be >= 1, got {batch_size}")
         if not 0 <= overlap[0] <= overlap[1] <= 1:
             raise ValueError(f"overlap must be a range within [0, 1], got {overlap}")
+        if color not in COLOR_MODES:
+            raise ValueError(f"color must be one of {', '.join(COLOR_MODES)}, got {color!r}")
+        self.views = tuple(replace(v, color=color) for v in (VIEW1, VIEW2))  # pretrain_loader's colour jitter
         self.root = ShardRoot(path)
         manifest = self.root.manifest()
         check_kind(manifest, "scannet", self.root)
@@ -429,7 +432,7 @@ class PairLoader:
         offset = d % workers  # the next batch is due from plan worker `offset`: DataLoader worker 0 plays it
         skip = [d // workers + (1 if p < offset else 0) for p in range(workers)]
         loader = DataLoader(_PairStream(self, self.epoch, skip, offset), batch_size=None, num_workers=self.num_workers,
-                            **self.dataloader_kwargs)
+                            **one_thread_workers(self.dataloader_kwargs))
         for batch in loader:
             self.batches_done += 1
             yield batch

@@ -12,6 +12,7 @@ import logging
 import multiprocessing
 import os
 import tarfile
+from functools import partial
 from typing import Any, Callable, Iterator, Literal
 
 import numpy as np
@@ -36,6 +37,21 @@ class ShortShard(EOFError):
     """A shard whose tar ends before the samples the manifest lists (cut at a member boundary, so the tar itself
     reads as whole): what it lacks is lost, counted and named like the rest of a damaged shard. Such a shard is not
     read again to make up for it (its first samples would come twice): the make-up passes read the other shards."""
+
+
+def one_thread_workers(dataloader_kwargs: dict) -> dict:
+    """DataLoader arguments with a worker_init_fn that keeps OpenCV to one thread in each worker (torch already
+    does so for itself): workers are the parallelism, and OpenCV's own threads on small images only contend with
+    them. A worker_init_fn of the caller's still runs, after."""
+    return {**dataloader_kwargs, "worker_init_fn": partial(_one_thread, dataloader_kwargs.get("worker_init_fn"))}
+
+
+def _one_thread(then, worker_id: int) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    if then is not None:
+        then(worker_id)
 
 
 def iter_span(root: ShardRoot, span: ShardSpan) -> Iterator[tuple[str, dict[str, bytes]]]:
@@ -135,10 +151,17 @@ class _Stream(IterableDataset):
         while True:
             produced = 0
             spans = own if first else [s for s in share if s.path not in self._broken]
-            samples = self._samples(spans, rng, count=first)
+            # shuffled as read (encoded members: a sixth of the decoded views' bytes in the buffer), then decoded
+            # and augmented just before batching, while the views are still in the cache for collate
+            samples = self._read(spans, count=first)
             if self.shuffle and self.shuffle_buffer > 1:
                 samples = _shuffled(samples, self.shuffle_buffer, rng)
-            for s in samples:
+            for where, key, members in samples:
+                try:
+                    s = self.transform(key, members, rng)
+                except (DecodeError, KeyError, ValueError) as e:
+                    self._skipped(f"{key} in {where}", e, count=first)
+                    continue
                 produced += 1
                 batch.append(s)
                 if len(batch) == self.batch_size:
@@ -167,21 +190,19 @@ class _Stream(IterableDataset):
             self.errors.value += n
         log.warning("skipped %s: %s", what, err)
 
-    def _samples(self, spans: list[ShardSpan], rng: np.random.Generator, count: bool = True) -> Iterator[dict]:
+    def _read(self, spans: list[ShardSpan], count: bool = True) -> Iterator[tuple[str, str, dict]]:
+        """(the shard, key, members) of each sample of the spans, in order; a shard that fails to read loses its
+        rest (skipped and counted)."""
         for span in spans:
             seen = 0
+            where = self.root / span.path
             try:
                 for key, members in self.reader(self.root, span):
                     seen += 1
-                    try:
-                        sample = self.transform(key, members, rng)
-                    except (DecodeError, KeyError, ValueError) as e:
-                        self._skipped(f"{key} in {self.root / span.path}", e, count=count)
-                        continue
-                    yield sample
+                    yield where, key, members
             except (tarfile.TarError, EOFError, OSError) as e:  # a truncated or damaged shard: its rest is lost
                 self._broken.add(span.path)
-                self._skipped(f"the rest of {self.root / span.path} (after {seen} samples)", e,
+                self._skipped(f"the rest of {where} (after {seen} samples)", e,
                               max(1, span.stop - span.start - seen), count=count)
 
 
@@ -296,7 +317,7 @@ class ShardLoader:
     def __iter__(self):
         skip, offset = self._skips()
         loader = DataLoader(self._dataset(skip, offset), batch_size=None, num_workers=self.num_workers,
-                            **self.dataloader_kwargs)
+                            **one_thread_workers(self.dataloader_kwargs))
         for batch in loader:
             self.batches_done += 1
             yield batch

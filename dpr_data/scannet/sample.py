@@ -4,7 +4,9 @@ Each scene is a textured room with boxes, ray-cast from a camera moving around i
 JPEG) and depth (640x480, zlib uint16 millimetres) are rendered with ScanNet-like but different intrinsics
 of one optical centre, so colour and depth agree geometrically only after proper registration. Like real
 scans, some frames lost tracking (camera_to_world all -inf), some have mostly invalid depth (sensor
-dropout), grazing surfaces and far walls read 0, and IMU records follow the frames.
+dropout), grazing surfaces and far walls read 0, and IMU records follow the frames. The depth is smooth (exact
+planes) unless depth_noise="sensor" adds a structured-light sensor's noise (sensor_noise): real scans' depth,
+which PNG compresses far worse.
 """
 
 from __future__ import annotations
@@ -144,8 +146,34 @@ def render_depth(scene: Scene, pose: np.ndarray, rng: np.random.Generator, dropo
     return np.where(invalid, 0, mm).astype(np.uint16)
 
 
+def sensor_noise(mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """`mm` (uint16 millimetres, 0 invalid) as a Kinect/Structure-class structured-light sensor would read it:
+    axial noise of standard deviation 0.0012 + 0.0019 (z - 0.4)^2 metres (Nguyen, Izadi and Lovell, 3DIMPVT
+    2012), quantised in inverse depth by 2.85e-3 per metre (a step of 2.85 mm at 1 m, 25 mm at 3 m), no reading
+    where depth jumps by more than 10 cm between neighbours, and 2% of pixels dropped at random."""
+    z = mm.astype(np.float64) / 1000.0
+    valid = mm > 0
+    sigma = 0.0012 + 0.0019 * (z - 0.4) ** 2
+    z = z + rng.standard_normal(z.shape) * sigma
+    q = 2.85e-3
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = 1.0 / (np.round((1.0 / z) / q) * q)
+    jump = np.zeros_like(valid)
+    dz = np.abs(np.diff(mm.astype(np.int32), axis=1)) > 100
+    jump[:, 1:] |= dz
+    jump[:, :-1] |= dz
+    dy = np.abs(np.diff(mm.astype(np.int32), axis=0)) > 100
+    jump[1:] |= dy
+    jump[:-1] |= dy
+    keep = valid & ~jump & (rng.random(z.shape) >= 0.02) & np.isfinite(z) & (z > 0) & (z < 65.535)
+    return np.where(keep, np.rint(z * 1000.0), 0).astype(np.uint16)
+
+
+DEPTH_NOISE = ("none", "sensor")
+
+
 def write_scene(path: Path, scene: Scene, frames: int, rng: np.random.Generator, unique_frames: int | None = None,
-                jpeg_quality: int = 92, progress: bool = False) -> None:
+                jpeg_quality: int = 92, progress: bool = False, depth_noise: str = "none") -> None:
     """Write one .sens scan. With unique_frames=K only K frames are rendered and then repeated (poses too):
     fast to make for benchmarks, same decode work per frame."""
     unique = frames if unique_frames is None else min(frames, unique_frames)
@@ -157,6 +185,8 @@ def write_scene(path: Path, scene: Scene, frames: int, rng: np.random.Generator,
                 pose = camera_to_world(scene, 2 * np.pi * i / max(unique, 8))
                 color = cv2.imencode(".jpg", render_color(scene, pose), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])[1]
                 depth = render_depth(scene, pose, rng, frame_has_dropout(i))
+                if depth_noise == "sensor":
+                    depth = sensor_noise(depth, rng)
                 cache.append((pose, color.tobytes(), zlib.compress(depth.tobytes(), 1)))
             pose, color, depth = cache[i % unique]
             if frame_is_lost(i):
@@ -165,23 +195,26 @@ def write_scene(path: Path, scene: Scene, frames: int, rng: np.random.Generator,
         w.close(imu_records=3)
 
 
-def _write_sample_scene(args: tuple[Path, str, int, int, tuple[int, int | None]]) -> str:
-    path, scene_id, n, seed, (frames, unique) = args
+def _write_sample_scene(args: tuple[Path, str, int, int, tuple[int, int | None], str]) -> str:
+    path, scene_id, n, seed, (frames, unique), depth_noise = args
     rng = np.random.default_rng([seed, n])
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_scene(path, Scene.random(rng), frames, rng, unique)
+    write_scene(path, Scene.random(rng), frames, rng, unique, depth_noise=depth_noise)
     return scene_id
 
 
 def make_sample(directory: str | os.PathLike, frames: int = 60, seed: int = 0,
                 scenes: dict[str, str] | None = None, unique_frames: int | None = None,
-                progress: bool = True, workers: int = 0) -> list[str]:
+                progress: bool = True, workers: int = 0, depth_noise: str = "none") -> list[str]:
     """Write DIR/scans/<scene>/<scene>.sens for each sample scene, one process per scene up to `workers`
     (0: all cores); returns the scene ids. Scene n is seeded by (seed, n), so the files do not depend on
-    the number of processes."""
+    the number of processes. depth_noise="sensor": sensor_noise on every depth frame (DEPTH_NOISE)."""
+    if depth_noise not in DEPTH_NOISE:
+        raise ValueError(f"depth_noise must be one of {', '.join(DEPTH_NOISE)}, got {depth_noise!r}")
     out = Path(directory)
     ids = list(scenes or SAMPLE_SCENES)
-    jobs = [(out / "scans" / sid / f"{sid}.sens", sid, n, seed, (frames, unique_frames)) for n, sid in enumerate(ids)]
+    jobs = [(out / "scans" / sid / f"{sid}.sens", sid, n, seed, (frames, unique_frames), depth_noise)
+            for n, sid in enumerate(ids)]
     workers = min(workers or len(os.sched_getaffinity(0)), len(jobs))
     bar = tqdm(total=len(jobs), desc="make-sample", unit="scene", disable=not progress)
     if workers <= 1:

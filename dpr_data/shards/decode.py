@@ -14,6 +14,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import simplejpeg
 
 from ..quiet import c_stderr
 from .depth_codec import DepthCodecError, decode_zstd_npy, depth_member
@@ -58,6 +59,33 @@ def frame_members(members: dict) -> str:
         raise DecodeError("missing member .depth.png (or .depth.npy.zst)") from None
 
 
+JPEG_REDUCTIONS = (1, 2, 4, 8)
+
+
+def decode_jpeg(data: bytes, reduce: int = 1, ext: str = "jpg", size: tuple[int, int] | None = None) -> np.ndarray:
+    """A JPEG -> (ceil(H / reduce), ceil(W / reduce), 3) uint8 RGB, by libjpeg-turbo (simplejpeg), strictly: data
+    that libjpeg only warns about (truncated, corrupt entropy-coded segments) is a DecodeError too. `reduce` in
+    JPEG_REDUCTIONS decodes in the DCT domain at that fraction of the size (scaled IDCT: output pixel i is the
+    mean-like filter of source pixels [reduce i, reduce (i + 1))), several times cheaper than decoding in full
+    and resizing. `size`: the (H, W) the full-size image must have (the frame's depth), else a DecodeError."""
+    if reduce not in JPEG_REDUCTIONS:
+        raise ValueError(f"reduce must be one of {JPEG_REDUCTIONS}, got {reduce}")
+    try:
+        if reduce == 1:
+            img = simplejpeg.decode_jpeg(data, "RGB")
+            h, w = img.shape[:2]
+        else:
+            h, w = simplejpeg.decode_jpeg_header(data)[:2]
+            img = simplejpeg.decode_jpeg(data, "RGB", min_height=-(-h // reduce), min_width=-(-w // reduce))
+    except ValueError as e:
+        raise DecodeError(f"undecodable {ext} ({len(data)} bytes): {e}") from None
+    if size is not None and (h, w) != tuple(size):
+        raise DecodeError(f"depth {tuple(size)} and rgb {(h, w)} differ in size")
+    if img.shape[:2] != (-(-h // reduce), -(-w // reduce)):  # libjpeg-turbo scales by eighths: 1/2, 1/4, 1/8 exist
+        raise DecodeError(f"{ext}: a 1/{reduce} decode of {w}x{h} gave {img.shape[1]}x{img.shape[0]}")
+    return img
+
+
 def decode_member(ext: str, data: bytes) -> Any:
     """Decode one member: jpg -> (H,W,3) uint8 RGB; *depth.png and *depth.npy.zst -> (H,W) uint16; png -> uint8
     RGB or gray; json -> object; npy (and npy.zst) -> array (allow_pickle=False); txt -> str."""
@@ -82,12 +110,13 @@ def decode_member(ext: str, data: bytes) -> Any:
             return np.load(io.BytesIO(data), allow_pickle=False)
         except ValueError as e:
             raise DecodeError(f"invalid npy: {e}") from None
-    if kind in ("jpg", "jpeg", "png"):
-        flags = cv2.IMREAD_UNCHANGED if kind == "png" else cv2.IMREAD_COLOR
-        if kind == "png" and (problem := png_problem(data)) is not None:
+    if kind in ("jpg", "jpeg"):
+        return decode_jpeg(data, ext=ext)
+    if kind == "png":
+        if (problem := png_problem(data)) is not None:
             raise DecodeError(f"undecodable {ext} ({len(data)} bytes): {problem}")
-        with c_stderr() as printed:  # libjpeg reports damage by printing it (PNGs were checked above)
-            img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+        with c_stderr() as printed:  # the chunks were checked above; zlib damage inside them is still printed
+            img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         if img is None or printed():
             raise DecodeError(f"undecodable {ext} ({len(data)} bytes)" + (f": {printed()}" if printed() else ""))
         if ext.endswith("depth.png"):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 import math
+import threading
 
 import numpy as np
 
@@ -26,6 +27,18 @@ DEPTH_MEMBERS = tuple(MEMBERS.values())
 PNG_COMPRESSION = 1  # zlib level of the depth PNG: 1 is ~3x faster to write than 3, ~8% larger
 ZSTD_LEVEL = 3
 MAX_DECODED_BYTES = 256 * 2**20  # a frame claiming more than this is damaged (or hostile), not decoded
+
+
+_LOCAL = threading.local()  # one zstd decompression context per thread, reused: a fresh one costs more than a frame
+
+
+def _decompressor():
+    d = getattr(_LOCAL, "zstd", None)
+    if d is None:
+        import zstandard
+
+        d = _LOCAL.zstd = zstandard.ZstdDecompressor()
+    return d
 
 
 class DepthCodecError(ValueError):
@@ -103,7 +116,7 @@ def decode_zstd_npy(data: bytes) -> np.ndarray:
                                   f"decoded bytes (at most {MAX_DECODED_BYTES} are read)")
         if not params.has_checksum:
             raise DepthCodecError("zstd frame without its content checksum (encode_depth writes one)")
-        d = zstandard.ZstdDecompressor().decompressobj()
+        d = _decompressor().decompressobj()
         raw = d.decompress(data)
         if not d.eof or d.unused_data:
             raise DepthCodecError("zstd frame " + ("cut short (truncated?)" if not d.eof else

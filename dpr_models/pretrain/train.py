@@ -44,6 +44,14 @@ def _init_distributed(device: torch.device) -> tuple[int, int]:
     return 0, 1
 
 
+def run_color(cfg: PretrainConfig, ckpts: Path) -> str:
+    """The colour jitter the run makes its views with: --color, but a run resumed from before that option (its
+    saved options lack it) goes on with the HSV steps it used."""
+    if cfg.resume and (ckpts / "last").exists() and "color" not in saved_config(ckpts / "last"):
+        return "hsv"
+    return cfg.color
+
+
 def train(cfg: PretrainConfig) -> dict:
     """Run (or resume) pretraining; returns the last step's metrics."""
     device = resolve_device(cfg.device)
@@ -55,9 +63,11 @@ def train(cfg: PretrainConfig) -> dict:
     torch.manual_seed(cfg.seed)
     model, ddp = distribute(make_model(cfg).to(device), world)
     optimizer = LARS([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
+    refuse_other_run(out, "pretrain")
+    color = run_color(cfg, ckpts)
     common = dict(batch_size=cfg.batch_size // world, resolution=cfg.low_resolution, seed=cfg.seed,
                   num_workers=cfg.num_workers, rank=rank, world_size=world, pin_memory=device.type == "cuda",
-                  normalize=False)
+                  normalize=False, color=color)
     if cfg.method == "pri3d":  # two frames of one scene, matched through depth and poses
         loader = pair_loader(cfg.data, "train", overlap=tuple(cfg.pri3d_overlap), **common)
         views = loader
@@ -66,7 +76,6 @@ def train(cfg: PretrainConfig) -> dict:
         views = loader.transform
     finish = FinishViews()  # the device half of the chosen augment mode
     total = cfg.epochs * len(loader)
-    refuse_other_run(out, "pretrain")
     step = 0
     data = fingerprint(ShardRoot(cfg.data).manifest())
     if cfg.resume:

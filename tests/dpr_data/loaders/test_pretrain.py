@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -142,7 +143,7 @@ def test_device_augment_equals_the_loader_path(shards):
 
     a = next(iter(pretrain_loader(shards, "train", batch_size=6, resolution=64, seed=2, shuffle=False)))
     b = next(iter(pretrain_loader(shards, "train", batch_size=6, resolution=64, seed=2, shuffle=False, augment="device")))
-    assert b["view1"].dtype == torch.uint8 and b["aug1"].shape == (6, 9)
+    assert b["view1"].dtype == torch.uint8 and b["aug1"].shape == (6, 10)
     torch.testing.assert_close(b["coords1"], a["coords1"])
     torch.testing.assert_close(b["depth2"], a["depth2"])
     b = PhotometricAugment()(b)
@@ -152,8 +153,9 @@ def test_device_augment_equals_the_loader_path(shards):
         assert levels.mean() < 1.0 and levels.max() < 8  # float32 torch vs the loader's uint8 steps
 
 
+@pytest.mark.parametrize("color", ["twist", "hsv"])
 @pytest.mark.parametrize("step", ["brightness", "contrast", "saturation", "hue", "gray", "blur", "solarize", "all"])
-def test_uint8_photometric_steps_match_the_float_reference(step):
+def test_uint8_photometric_steps_match_the_float_reference(step, color):
     from dpr_data.loaders.augment import photometric
     from dpr_data.loaders.pretrain import photometric_u8
 
@@ -165,14 +167,38 @@ def test_uint8_photometric_steps_match_the_float_reference(step):
          "saturation": [1, 1.0, 1.0, 1.2, 0.0, 0, 0, 1.0, 0], "hue": [1, 1.0, 1.0, 1.0, 0.09, 0, 0, 1.0, 0],
          "gray": [0, 1, 1, 1, 0, 1, 0, 1.0, 0], "blur": [0, 1, 1, 1, 0, 0, 1, 1.7, 0],
          "solarize": [0, 1, 1, 1, 0, 0, 0, 1.0, 1], "all": [1, 0.8, 1.3, 0.85, -0.07, 0, 1, 0.9, 1]}[step]
-    p = np.array(p, np.float32)
+    p = np.array(p + [color == "hsv"], np.float32)
     ours = photometric_u8(img, p)
     ref = photometric(torch.from_numpy(img.transpose(2, 0, 1).copy())[None], torch.from_numpy(p)[None])[0].numpy()
     err = np.abs(ours - ref) * 0.229 * 255  # grey levels; uint8 HSV round trips cost about half a level
-    plain = photometric_u8(img, np.array([0, 1, 1, 1, 0, 0, 0, 1, 0], np.float32))
+    plain = photometric_u8(img, np.array([0, 1, 1, 1, 0, 0, 0, 1, 0, 0], np.float32))
     effect = np.abs(plain - ref) * 0.229 * 255  # what the step itself changes
     assert err.mean() < 1.0 and np.percentile(err, 99) < 8 and err.mean() < effect.mean() / 4, \
         (err.mean(), np.percentile(err, 99), effect.mean())
+    if color == "twist":  # one rounding in all: tighter than the HSV chain's
+        assert err.mean() < 0.4 and np.percentile(err, 99) < 1.5, (err.mean(), np.percentile(err, 99))
+
+
+def test_the_twist_colour_jitter_is_torchvisions_without_hue_and_turns_hue_the_same_way():
+    """Brightness, contrast and saturation through one matrix are torchvision's formulas where nothing clips; hue
+    rotates colours in the direction HSV's hue does (red -> yellow -> green for a positive shift) and keeps grey."""
+    import torchvision.transforms.v2.functional as TF
+
+    from dpr_data.loaders.pretrain import _twist
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(60, 190, (32, 32, 3), dtype=np.uint8)  # mid-range: factors of 1 +- 0.3 never clip
+    t = torch.from_numpy(img.transpose(2, 0, 1).copy())
+    ref = TF.adjust_saturation(TF.adjust_contrast(TF.adjust_brightness(t.float() / 255, 1.2), 0.8), 1.15)
+    ours = _twist(img, 1.2, 0.8, 1.15, 0.0).astype(np.float32) / 255
+    assert np.abs(ours - ref.numpy().transpose(1, 2, 0)).max() <= 1 / 255 + 1e-6
+    wheel = np.zeros((1, 6, 3), np.uint8)
+    wheel[0] = [[200, 30, 30], [200, 200, 30], [30, 200, 30], [30, 200, 200], [30, 30, 200], [200, 30, 200]]
+    hue = lambda x: cv2.cvtColor(x, cv2.COLOR_RGB2HSV_FULL)[0, :, 0].astype(int)  # noqa: E731
+    turned = (hue(_twist(wheel, 1.0, 1.0, 1.0, 0.05)) - hue(wheel) + 128) % 256 - 128  # in 1/256 turns
+    assert (turned > 0).all() and 4 < turned.mean() < 28, turned  # 0.05 turn is 12.8 of them
+    grey = np.full((4, 4, 3), 117, np.uint8)
+    assert (_twist(grey, 1.0, 1.0, 1.3, 0.08) == 117).all()
 
 
 def test_depth_pooling_on_the_device_equals_pool_depth_for_any_box_and_flip():
@@ -379,3 +405,107 @@ def test_only_this_projects_member_types_decode(tmp_path):
     ok, png = cv2.imencode(".png", deep)
     got = decode_member("depth.png", png.tobytes())
     assert got.dtype == np.uint16 and (got == deep).all()
+
+
+def _frame(h=240, w=320, seed=0) -> np.ndarray:
+    """A photo-like frame: smooth shading, edges and fine texture (what area averaging and DCT scaling differ on)."""
+    yy, xx = np.mgrid[:h, :w].astype(np.float32)
+    rng = np.random.default_rng(seed)
+    img = np.stack([120 + 80 * np.sin(xx / 23) * np.cos(yy / 31), 110 + 90 * ((xx // 40 + yy // 30) % 2),
+                    128 + 60 * np.sin((xx + yy) / 11)], -1) + rng.normal(0, 6, (h, w, 3))
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_a_jpeg_decoded_at_a_fraction_of_its_size_is_the_area_average_of_the_full_decode():
+    """libjpeg-turbo's scaled IDCT (JPEG_REDUCTIONS) against a full decode then INTER_AREA: within 2 grey levels on
+    average on a textured, grainy frame (1.7 at 1/2, 1.2 at 1/4, 0.8 at 1/8), 99% of values within 10; bad input is a DecodeError either way (truncated, corrupt, another size than the depth)."""
+    from dpr_data.shards.decode import DecodeError, decode_jpeg
+
+    data = cv2.imencode(".jpg", _frame()[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 92])[1].tobytes()
+    full = decode_jpeg(data)
+    assert full.shape == (240, 320, 3)
+    for k in (2, 4, 8):
+        small = decode_jpeg(data, k, size=(240, 320))
+        assert small.shape == (240 // k, 320 // k, 3)
+        ref = cv2.resize(full, (320 // k, 240 // k), interpolation=cv2.INTER_AREA)
+        err = np.abs(small.astype(int) - ref)
+        assert err.mean() < 2.0 and np.percentile(err, 99) <= 10, (k, err.mean(), np.percentile(err, 99))
+    for bad in (data[: len(data) // 2], data[:600] + bytes(400) + data[1000:], b"not a jpeg"):
+        for k in (1, 2):
+            with pytest.raises(DecodeError, match="undecodable jpg"):
+                decode_jpeg(bad, k)
+    with pytest.raises(DecodeError, match=r"depth \(240, 321\) and rgb \(240, 320\) differ in size"):
+        decode_jpeg(data, 2, size=(240, 321))
+    with pytest.raises(ValueError, match="reduce must be one of"):
+        decode_jpeg(data, 3)
+
+
+def test_crops_that_shrink_2x_or_more_come_from_a_smaller_level_close_to_inter_area():
+    """The loader's Pyramid (area halvings, or a JPEG's scaled decode, then bilinear under 2x) against INTER_AREA
+    from the full-size crop, for boxes on the level's grid (on_level) shrinking 2x to 7.8x to 56 px views: within
+    2 grey levels on average on a textured frame, where plain bilinear from full size is 3-4x further off."""
+    from dpr_data.loaders.pretrain import Pyramid, on_level, reduction
+
+    img = _frame(480, 640, 1)
+    rng = np.random.default_rng(0)
+    errs, plain = [], []
+    for _ in range(40):
+        cw = int(rng.integers(112, 440))
+        ch = min(480, int(cw * rng.uniform(0.75, 1.33)))
+        x0, y0 = int(rng.integers(0, 640 - cw + 1)), int(rng.integers(0, 480 - ch + 1))
+        k = reduction((x0, y0, cw, ch), 56)
+        x0, y0, cw, ch = box = on_level((x0, y0, cw, ch), k, 480, 640)
+        assert k >= 2 and all(v % k == 0 for v in box) and x0 + cw <= 640 and y0 + ch <= 480
+        flip = bool(rng.random() < 0.5)
+        crop = img[y0:y0 + ch, x0:x0 + cw]
+        ref = cv2.resize(crop, (56, 56), interpolation=cv2.INTER_AREA)
+        ref = ref[:, ::-1] if flip else ref
+        got = Pyramid(img).view(box, flip, 56, k)
+        assert got.shape == (56, 56, 3)
+        errs.append(np.abs(got.astype(int) - ref).mean())
+        lin = cv2.resize(crop, (56, 56), interpolation=cv2.INTER_LINEAR)
+        plain.append(np.abs((lin[:, ::-1] if flip else lin).astype(int) - ref).mean())
+    assert np.mean(errs) < 2.0 and max(errs) < 3.5 and np.mean(plain) > 2 * np.mean(errs), \
+        (np.mean(errs), max(errs), np.mean(plain))
+    assert reduction((0, 0, 111, 100), 56) == 1 and reduction((0, 0, 450, 300), 56) == 8
+    box = (5, 9, 100, 90)  # shrinks under 2x: straight from the full-size image, bilinear
+    ref = cv2.resize(img[9:99, 5:105], (56, 56), interpolation=cv2.INTER_LINEAR)
+    assert np.array_equal(Pyramid(img).view(box, False, 56), ref)
+    half = Pyramid(cv2.resize(img, (320, 240), interpolation=cv2.INTER_AREA), 2, (480, 640))  # decoded at 1/2
+    assert np.array_equal(half.view((200, 100, 240, 200), True, 56, 4),
+                          Pyramid(img).view((200, 100, 240, 200), True, 56, 4))
+
+
+def test_the_loaders_normalised_batch_is_each_views_own_normalisation(shards):
+    """normalize=True writes float32 in collate: the same values, bit for bit, as normalising each uint8 view."""
+    from dpr_data.loaders.pretrain import MEAN, STD
+
+    kw = dict(batch_size=5, resolution=48, seed=4, shuffle=False)
+    a = next(iter(pretrain_loader(shards, "train", **kw)))
+    b = next(iter(pretrain_loader(shards, "train", normalize=False, **kw)))
+    for k in ("view1", "view2"):
+        assert a[k].dtype == torch.float32 and b[k].dtype == torch.uint8
+        levels = np.arange(256, dtype=np.float32)
+        lut = ((levels[:, None] / 255.0 - MEAN) / STD).astype(np.float32)  # (256, 3)
+        want = np.stack([lut[b[k].numpy()[:, c], c] for c in range(3)], 1)
+        assert np.array_equal(a[k].numpy(), want)
+    for k in ("coords1", "depth2", "depth_range"):
+        assert torch.equal(a[k], b[k])
+
+
+def test_color_hsv_draws_the_same_views_and_says_so_in_its_parameters(shards):
+    from dpr_data.loaders.augment import PhotometricAugment
+
+    kw = dict(batch_size=6, resolution=64, seed=2, shuffle=False)
+    twist = next(iter(pretrain_loader(shards, "train", augment="device", **kw)))
+    hsv = next(iter(pretrain_loader(shards, "train", augment="device", color="hsv", **kw)))
+    assert torch.equal(twist["view1"], hsv["view1"]) and torch.equal(twist["coords2"], hsv["coords2"])
+    assert (twist["aug1"][:, 9] == 0).all() and (hsv["aug1"][:, 9] == 1).all()
+    assert torch.equal(twist["aug2"][:, :9], hsv["aug2"][:, :9])
+    loader_hsv = next(iter(pretrain_loader(shards, "train", color="hsv", **kw)))
+    done = PhotometricAugment()(hsv)
+    for k in ("view1", "view2"):  # the device twin follows the flag: it matches the loader's HSV steps
+        levels = (done[k] - loader_hsv[k]).abs() * 0.229 * 255
+        assert levels.mean() < 1.0 and levels.max() < 8
+    with pytest.raises(ValueError, match="color must be one of twist, hsv"):
+        pretrain_loader(shards, "train", color="rgb", **kw)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -183,7 +184,6 @@ def test_pri3d_without_frame_pairs_is_one_line(shards, tmp_path, capsys):
 def test_resume_over_data_rebuilt_under_the_run_is_refused(shards, tmp_path):
     """The data's fingerprint (every shard's hash) is in each checkpoint: a rebuilt --data would change the
     schedule and the samples already seen, so the resume is refused by name; the same data resumes."""
-    import json
     import shutil
 
     data = shutil.copytree(shards, tmp_path / "data")
@@ -268,3 +268,16 @@ def test_resuming_a_finished_run_says_there_is_nothing_to_do(shards, tmp_path, c
     assert main([*args, "--resume"]) == 0
     out = capsys.readouterr().out
     assert "already trained to step 1; nothing to do" in out and "nan" not in out, out
+
+
+def test_a_run_from_before_the_color_option_resumes_with_the_hsv_steps_it_used(shards, tmp_path):
+    from dpr_models.pretrain.train import run_color
+
+    ckpts = tmp_path / "run" / "checkpoints"
+    (ckpts / "last").mkdir(parents=True)
+    saved = cfg(shards, tmp_path / "run").to_json()
+    for options, resume, color, want in [({k: v for k, v in saved.items() if k != "color"}, True, "twist", "hsv"),
+                                         (saved, True, "twist", "twist"), ({**saved, "color": "hsv"}, True, "hsv", "hsv"),
+                                         ({}, False, "twist", "twist"), ({}, False, "hsv", "hsv")]:
+        (ckpts / "last" / "config.json").write_text(json.dumps(options))
+        assert run_color(cfg(shards, tmp_path / "run", resume=resume, color=color), ckpts) == want
