@@ -105,12 +105,6 @@ def _contiguous(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k: v.detach().contiguous().cpu() for k, v in d.items()}
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    tmp = Path(path).with_name(f".{Path(path).name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
-    os.replace(tmp, path)
-
-
 def link(parent: Path, name: str, target: str) -> None:
     """Point parent/name at parent/target, atomically."""
     tmp_link = parent / f".{name}.tmp"

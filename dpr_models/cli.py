@@ -73,8 +73,7 @@ def run(cmd) -> int:
               f"{res['episodes']} episodes")
         return 0
     if isinstance(cmd, EvalConfig):
-        from .bc.evaluate import evaluate_checkpoint, resolve_checkpoint
-        from .bc.expert import dataset_of
+        from .bc.evaluate import dataset_of, evaluate_checkpoint, resolve_checkpoint
         from .checkpoint import run_folder
 
         ckpt = resolve_checkpoint(Path(cmd.policy), cmd.checkpoint)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import platform
+from contextlib import contextmanager
 
 import torch
 
@@ -61,3 +62,17 @@ def to_device(batch: dict, device: torch.device) -> dict:
         return v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v
 
     return {k: move(v) for k, v in batch.items()}
+
+
+@contextmanager
+def torch_threads(n: int | None):
+    """torch's intra-op thread count set to `n` inside the block (None: left as it is) and the caller's restored
+    after it, also on an error: evaluations run on one thread, as their worker processes do, so a policy's floats
+    and its episodes are the same either way."""
+    before = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

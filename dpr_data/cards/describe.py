@@ -120,6 +120,9 @@ def _hub_json_feature(name: str, value: Any) -> dict:
 
 def _feature(kind: str, ext: str, value: Any) -> Feature:
     doc = MEMBER_DOCS.get(kind, {}).get(ext, "")
+    if not doc and ext.endswith(".depth.npy.zst"):  # a camera's depth, zstd-coded (collect-demos --depth-codec zstd)
+        doc = (f"depth of camera {ext.split('.')[0]}, millimetres, 0 = invalid: a uint16 .npy compressed by zstd "
+               "(np.load(io.BytesIO(zstandard.decompress(b))))")
     if isinstance(value, np.ndarray) and ext.rsplit(".", 1)[-1] in ("jpg", "jpeg", "png"):
         if not doc:
             doc = ("depth of camera " if ext.endswith("depth.png") else "RGB of camera ") + ext.split(".")[0]

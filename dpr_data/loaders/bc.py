@@ -31,6 +31,7 @@ import torch
 
 from ..errors import DprDataError
 from ..shards.decode import DecodeError, decode_member
+from ..shards.depth_codec import DEPTH_MEMBERS
 from ..shards.manifest import STATE_ONLY, state_only
 from .features import FeatureTable
 from .pretrain import MEAN, STD, planes
@@ -131,12 +132,18 @@ class BCTransform:
     def __call__(self, key: str, members: dict[str, bytes], rng: np.random.Generator) -> dict:
         if self.features is not None:
             return self._from_table(key)
-        names = [f"{cam}.png" for cam in self.cameras] + ([f"{cam}.depth.png" for cam in self.cameras] if self.depth else [])
-        for name in names:
+        for name in [f"{cam}.png" for cam in self.cameras]:
             if name not in members:
-                raise DecodeError(f"missing member .{name}" + (" (collect the demos with --depth)" if "depth" in name else ""))
+                raise DecodeError(f"missing member .{name}")
         views = [decode_member("png", members[f"{cam}.png"]) for cam in self.cameras]
-        depths = [decode_member("depth.png", members[f"{cam}.depth.png"]) for cam in self.cameras] if self.depth else None
+        depths = None
+        if self.depth:
+            depths = []
+            for cam in self.cameras:
+                ext = next((f"{cam}.{d}" for d in DEPTH_MEMBERS if f"{cam}.{d}" in members), None)
+                if ext is None:
+                    raise DecodeError(f"missing member .{cam}.depth.png (collect the demos with --depth)")
+                depths.append(decode_member(ext, members[ext]))
         if depths is not None:  # at each view's size first, so a shift moves both by the same pixels
             depths = [d if d.shape[:2] == v.shape[:2] else cv2.resize(d, v.shape[1::-1], interpolation=cv2.INTER_NEAREST)
                       for d, v in zip(depths, views)]

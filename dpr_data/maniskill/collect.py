@@ -86,7 +86,8 @@ def _attempt(cfg: CollectDemosConfig, staging: Path, k: int) -> dict:
         traj = rollout(expert, rec, cfg.task, seed, cfg.max_episode_steps, cfg.depth, source=f"{cfg.expert}:{cfg.task}")
         record["planner_success"] = record["success"] = traj.succeeded
         if traj.succeeded:
-            record["staged"] = stage_trajectory(traj, k, staging, f"traj-{k:06d}", rec.action_space).to_json()
+            record["staged"] = stage_trajectory(traj, k, staging, f"traj-{k:06d}", rec.action_space,
+                                                 cfg.depth_codec).to_json()
         staging.mkdir(parents=True, exist_ok=True)
         write_json_atomic(staging / f"attempt-{k:06d}.json", record)
         return record
@@ -98,7 +99,8 @@ def _attempt(cfg: CollectDemosConfig, staging: Path, k: int) -> dict:
         traj = _ENVS.render_joint_actions(actions, seed, source=f"{cfg.expert}:{cfg.task}")
         record["success"] = traj.succeeded
         if traj.succeeded:
-            record["staged"] = stage_trajectory(traj, k, staging, f"traj-{k:06d}", _ENVS.record.action_space).to_json()
+            record["staged"] = stage_trajectory(traj, k, staging, f"traj-{k:06d}", _ENVS.record.action_space,
+                                                 cfg.depth_codec).to_json()
     staging.mkdir(parents=True, exist_ok=True)
     write_json_atomic(staging / f"attempt-{k:06d}.json", record)
     return record

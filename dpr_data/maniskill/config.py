@@ -16,7 +16,7 @@ from ..storage import check_in_process, location
 @dataclass(frozen=True, kw_only=True)
 class DemosOutput:
     """Where and how a demos build writes, and where its units run (none of it changes what is written except
-    the shard limits)."""
+    the shard limits and the depth coding)."""
 
     out: str
     """Output folder; the task's shards go to OUT/<task>/. A URL (s3://...): built in a local work folder
@@ -28,6 +28,9 @@ class DemosOutput:
     """Where the units run: this machine's processes, or Ray tasks (the `.[ray]` extra); the same bytes."""
     ray_address: str | None = None
     """--engine ray: the cluster (HOST:PORT, ray://HOST:PORT, auto; else RAY_ADDRESS; else a local Ray)."""
+    depth_codec: Literal["png", "zstd"] = "png"
+    """With --depth, how each camera's depth is stored: png (<cam>.depth.png, a 16-bit PNG) or zstd
+    (<cam>.depth.npy.zst, a uint16 .npy under zstd: smaller and 4-6x faster to decode; the same values)."""
     shard_max_samples: int = 2000
     """At most this many steps per shard."""
     shard_max_bytes: int = 256 * 2**20
@@ -44,11 +47,17 @@ class DemosOutput:
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
 
+    def _check_depth_codec(self, depth: bool) -> None:
+        if self.depth_codec != "png" and not depth:
+            raise ConfigError(f"--depth-codec {self.depth_codec} codes the stored depth: add --depth")
+
     def output_config(self) -> dict:
         """The options that decide what is written: a rerun resumes only if these are equal."""
         d = asdict(self)
         for k in self.VOLATILE:
             d.pop(k)
+        if d["depth_codec"] == "png":  # builds from before the option hold PNG depth and do not name it
+            d.pop("depth_codec")
         return d
 
 
@@ -104,6 +113,7 @@ class CollectDemosConfig(DemosOutput):
         self._check_positive("num_trajectories", "image_size", "max_episode_steps")
         if self.depth and not self.cameras:
             raise ConfigError("--depth needs the cameras: drop --no-cameras")
+        self._check_depth_codec(self.depth)
         if not 0 <= self.action_noise <= 1:
             raise ConfigError(f"--action-noise must be in [0, 1] (a std in normalised action units), got {self.action_noise}")
         if not 0 <= self.action_noise_rho < 1:
@@ -174,6 +184,7 @@ class ConvertDemosConfig(DemosOutput):
         if why := check_in_process(self.file, self.workers, self.engine, "FILE"):
             raise ConfigError(why)
         self._check_positive("image_size", "max_episode_steps")
+        self._check_depth_codec(self.depth)
 
     def output_config(self) -> dict:
         d = super().output_config()

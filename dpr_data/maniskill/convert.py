@@ -235,7 +235,7 @@ def _convert_one(cfg: ConvertDemosConfig, path: str, task: str, observed: bool, 
         action_space = envs.record.action_space
         actions = np.asarray(_need(g, "actions", where)[()], np.float32)
         traj = envs.render_joint_actions(actions, episode_seed(ep), source=where)
-    return stage_trajectory(traj, tid, staging, f"traj-{tid:06d}", action_space)
+    return stage_trajectory(traj, tid, staging, f"traj-{tid:06d}", action_space, cfg.depth_codec)
 
 
 def _close_envs() -> None:

@@ -135,7 +135,8 @@ def load_staged(path: Path) -> StagedTrajectory | None:
     return st if Path(st.tar).is_file() and Path(st.arrays).is_file() else None
 
 
-def stage_trajectory(traj, trajectory_id: int, staging: Path, name: str, action_space=None) -> StagedTrajectory:
+def stage_trajectory(traj, trajectory_id: int, staging: Path, name: str, action_space=None,
+                     depth_codec: str = "png") -> StagedTrajectory:
     """Write a trajectory's samples (tar) and arrays (npz) under `staging/name.*`, then its record
     (`name.json`, atomically, last: a record means the rest is complete)."""
     from ..shards.writer import TarFileWriter
@@ -145,7 +146,7 @@ def stage_trajectory(traj, trajectory_id: int, staging: Path, name: str, action_
     tar = staging / f"{name}.tar"
     w = TarFileWriter(tar)
     try:
-        for key, members in traj.samples(trajectory_id):
+        for key, members in traj.samples(trajectory_id, depth_codec):
             w.add(key, members)
     except BaseException:
         w.abort()

@@ -1,7 +1,7 @@
 """A demonstration as typed arrays, and its samples: one per step, key `<trajectory:06d>/<step:04d>`.
 
-Members: `<cam>.png` (lossless RGB) for each camera, `<cam>.depth.png` (uint16 mm) when depth was asked
-for, `proprio.npy` (float32, flat: see the manifest's proprio_groups), `action.npy`, `goal.npy` (float32),
+Members: `<cam>.png` (lossless RGB) for each camera, `<cam>.depth.png` (uint16 mm; `<cam>.depth.npy.zst` with
+--depth-codec zstd: shards/depth_codec.py) when depth was asked for, `proprio.npy` (float32, flat: see the manifest's proprio_groups), `action.npy`, `goal.npy` (float32),
 `json` (task, trajectory, step, seed, reward, success, done); `executed_action.npy` where the build stepped noisy
 actions (collect-demos --action-noise: `action.npy` is then the expert's own action, this one what the env ran).
 """
@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from ..errors import SourceError
-from ..shards.depth_codec import PNG_COMPRESSION  # the builders' one zlib level
+from ..shards.depth_codec import PNG_COMPRESSION, encode_depth  # PNG_COMPRESSION: the builders' one zlib level
 from .observations import flatten, group_slices
 
 
@@ -84,14 +84,15 @@ class Trajectory:
     def proprio_groups(self) -> list[dict]:
         return group_slices(self.proprio)
 
-    def samples(self, trajectory_id: int) -> Iterator[tuple[str, dict[str, bytes]]]:
+    def samples(self, trajectory_id: int, depth_codec: str = "png") -> Iterator[tuple[str, dict[str, bytes]]]:
         flat = flatten(self.proprio)
         for t in range(self.length):
             members: dict[str, bytes] = {}
             for cam, imgs in self.images.items():
                 members[f"{cam}.png"] = _png(imgs[t][..., ::-1])
                 if cam in self.depths:
-                    members[f"{cam}.depth.png"] = _png(self.depths[cam][t])
+                    ext, data = encode_depth(np.ascontiguousarray(self.depths[cam][t], np.uint16), depth_codec)
+                    members[f"{cam}.{ext}"] = data
             members["proprio.npy"] = _npy(flat[t])
             members["action.npy"] = _npy(self.actions[t])
             if self.executed_actions is not None:

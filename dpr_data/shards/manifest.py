@@ -19,7 +19,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .. import __version__
-from ..errors import ShardError
+from ..errors import OutputError, ShardError
 
 FORMAT = "dpr-shards"
 FORMAT_VERSION = 1
@@ -149,3 +149,33 @@ def parse_manifest(text: str | None, path: str, out: str) -> Manifest:
         err = e.errors()[0]
         where = ".".join(str(p) for p in err["loc"])
         raise ShardError(f"{path}: invalid field '{where}': {err['msg']}") from None
+
+
+# Options added after builds were made, left out of a build's options while at their default (so earlier builds
+# still resume): an absent one is shown as its default.
+LATER_DEFAULTS = {"depth_codec": "png"}
+
+
+def config_diff(old: dict, new: dict) -> str:
+    """The options that differ; one absent from a config shows as "(not set)" (collect-demos leaves cameras out
+    of a camera build's options, and the camera options out of a state-only one's), or as its default for the
+    options of LATER_DEFAULTS."""
+    keys = sorted(set(old) | set(new))
+
+    def show(d: dict, k: str) -> str:
+        if k in d:
+            return repr(d[k])
+        return f"{LATER_DEFAULTS[k]!r} (the default)" if k in LATER_DEFAULTS else "(not set)"
+
+    return ", ".join(f"{k}: {show(old, k)} -> {show(new, k)}" for k in keys if old.get(k, ...) != new.get(k, ...))
+
+
+def refuse_other_build(where, old: Manifest | None, kind: str, config: dict) -> None:
+    """An OutputError naming what differs when the build at `where` (its manifest `old`) is of another kind or
+    was made with other options than `config`; nothing when it is the same build. The one refusal of a folder and
+    of a store."""
+    if old is not None and old.kind == kind and old.config == config:
+        return
+    what = config_diff(old.config, config) if old is not None and old.kind == kind else \
+        f"kind {old.kind}" if old is not None else "unreadable manifest"
+    raise OutputError(f"{where}: built with other options ({what}); pass --overwrite to replace it")

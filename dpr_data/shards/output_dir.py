@@ -21,25 +21,7 @@ from typing import Callable
 
 from ..errors import OutputError, ShardError
 from ..storage import is_url
-from .manifest import MANIFEST_NAME, Manifest, read_manifest
-
-# Options added after builds were made, left out of a build's options while at their default (so earlier builds
-# still resume): an absent one is shown as its default.
-LATER_DEFAULTS = {"depth_codec": "png"}
-
-
-def config_diff(old: dict, new: dict) -> str:
-    """The options that differ; one absent from a config shows as "(not set)" (collect-demos leaves cameras out
-    of a camera build's options, and the camera options out of a state-only one's), or as its default for the
-    options of LATER_DEFAULTS."""
-    keys = sorted(set(old) | set(new))
-
-    def show(d: dict, k: str) -> str:
-        if k in d:
-            return repr(d[k])
-        return f"{LATER_DEFAULTS[k]!r} (the default)" if k in LATER_DEFAULTS else "(not set)"
-
-    return ", ".join(f"{k}: {show(old, k)} -> {show(new, k)}" for k in keys if old.get(k, ...) != new.get(k, ...))
+from .manifest import MANIFEST_NAME, Manifest, read_manifest, refuse_other_build
 
 
 def remove_temporaries(out: Path) -> None:
@@ -71,8 +53,7 @@ def prepare_output(out: Path, kind: str, config: dict, overwrite: bool, clear: C
             remove_temporaries(out)
             return old
         if not overwrite:
-            what = config_diff(old.config, config) if old and old.kind == kind else f"kind {old.kind}"
-            raise OutputError(f"{out}: built with other options ({what}); pass --overwrite to replace it")
+            refuse_other_build(out, old, kind, config)
     elif not overwrite:
         raise OutputError(f"{out}: not empty and holds no {MANIFEST_NAME}; choose an empty folder or pass --overwrite")
     clear(out)

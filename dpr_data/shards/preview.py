@@ -18,7 +18,7 @@ DEPTH_RANGE_MM = (300, 5000)
 
 
 def _tile(ext: str, img: np.ndarray) -> np.ndarray:
-    if ext in DEPTH_MEMBERS:
+    if ext.endswith(DEPTH_MEMBERS):  # a frame's depth.png or depth.npy.zst, a camera's <cam>.depth.*
         lo, hi = DEPTH_RANGE_MM
         scaled = np.clip((img.astype(np.float32) - lo) / (hi - lo) * 255, 0, 255).astype(np.uint8)
         tile = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)
@@ -58,7 +58,7 @@ def write_preview(out: str | os.PathLike, path: str | os.PathLike, samples: int 
             if n >= per_shard or len(rows) >= samples:
                 break
             tiles = [_tile(ext, decode_member(ext, data)) for ext, data in members.items()
-                     if ext in ("jpg", "png") or ext.endswith(".png") or ext in DEPTH_MEMBERS]
+                     if ext in ("jpg", "png") or ext.endswith(".png") or ext.endswith(DEPTH_MEMBERS)]
             if not tiles:
                 continue
             h = tiles[0].shape[0]

@@ -29,7 +29,15 @@ from pathlib import Path
 
 from ..errors import OutputError, ShardError
 from ..storage import as_path, location, storage_errors
-from .manifest import MANIFEST_NAME, Manifest, inside, parse_manifest, read_manifest, write_json_atomic
+from .manifest import (
+    MANIFEST_NAME,
+    Manifest,
+    inside,
+    parse_manifest,
+    read_manifest,
+    refuse_other_build,
+    write_json_atomic,
+)
 from .verify import sha256_file
 
 PROBE = ".dpr-write-probe"
@@ -71,14 +79,11 @@ class RemoteOutput:
 
     def preflight(self, kind: str, config: dict, overwrite: bool) -> None:
         """Refuse, before anything is built, a store that cannot be written or that holds something else."""
-        from .output_dir import config_diff
-
         with self._errors("cannot list"):
             listed = self.fs.ls(self.root, detail=False) if self.fs.isdir(self.root) else []
         old = self.remote_manifest(overwrite)
-        if old is not None and (old.kind, old.config) != (kind, config) and not overwrite:
-            what = config_diff(old.config, config) if old.kind == kind else f"kind {old.kind}"
-            raise OutputError(f"{self.url}: built with other options ({what}); pass --overwrite to replace it")
+        if old is not None and not overwrite:
+            refuse_other_build(self.url, old, kind, config)
         ours = {f"{self.root}/{MANIFEST_NAME}", f"{self.root}/{PROBE}"}
         others = [p for p in listed if p.rstrip("/") not in ours and not _hidden(p)]
         ledger = self._ledger()

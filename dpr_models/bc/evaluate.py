@@ -41,8 +41,8 @@ from dpr_data.loaders import (
     worker_pool,
 )
 
-from ..checkpoint import resolve_run_checkpoint
-from ..devices import resolve_device, to_device
+from ..checkpoint import resolve_run_checkpoint, run_folder
+from ..devices import resolve_device, to_device, torch_threads
 from ..policy.config import PolicyConfig
 from ..policy.policy import BCPolicy
 from .config import EvalOptions
@@ -166,13 +166,22 @@ def _worker_run(seeds: list[int], record: list[int], end_at_success: bool) -> tu
 ACTS_ON = ("task", "control_mode", "robot", "proprio_groups", "cameras", "image_size")  # what a policy was built for
 
 
+def dataset_of(checkpoint: Path, cfg: dict) -> Path:
+    """The demos a checkpoint's observation pipeline comes from: the run's --demos, else the copy of their
+    manifest, stats and index kept in RUN/dataset (a run stays usable when the shards move). A relative --demos
+    (a shipped policy's `dataset`) is relative to the run folder."""
+    run = run_folder(checkpoint)
+    demos = Path(cfg["demos"])
+    demos = demos if demos.is_absolute() else run / demos
+    if (demos / "manifest.json").exists():
+        return demos
+    return run / "dataset"
+
+
 def check_acts_on(checkpoint: Path, cfg: dict, demos: str | os.PathLike) -> None:
     """One line unless `demos` describe the env and observations the policy was trained on (its own demos' manifest,
     kept in the run): another task, control mode, robot, proprio groups, cameras or image size would run and score
     a meaningless 0%."""
-    from ..checkpoint import run_folder
-    from .expert import dataset_of
-
     kept = run_folder(Path(checkpoint)) / "dataset"  # the manifest as trained on: a --demos rebuilt since differs
     own = kept if (kept / "manifest.json").exists() else dataset_of(Path(checkpoint), cfg)
     a, b = (ShardRoot(p).manifest().model_extra or {} for p in (own, demos))
@@ -203,13 +212,10 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike,
         with startup_errors(str(demos), DataError):  # as a worker's: one line
             env = obs.make_env(opts.max_episode_steps or None,
                                num_envs=len(seeds) if opts.sim_backend == "physx_cuda" else 1, sim_backend=opts.sim_backend)
-        threads = torch.get_num_threads()
-        if dev.type == "cpu":
-            torch.set_num_threads(1)  # as in the worker processes: the same floats, so the same episodes
-        try:
-            episodes, videos = run_episodes(policy.to(dev), obs, env, seeds, dev, record, bar, opts.end_at_success)
+        try:  # on the CPU one thread, as in the worker processes: the same floats, so the same episodes
+            with torch_threads(1 if dev.type == "cpu" else None):
+                episodes, videos = run_episodes(policy.to(dev), obs, env, seeds, dev, record, bar, opts.end_at_success)
         finally:
-            torch.set_num_threads(threads)
             env.close()
     else:
         chunks = [seeds[i::opts.workers] for i in range(opts.workers)]

@@ -10,9 +10,8 @@ import torch
 
 from dpr_data.loaders import OnlineObservations, check_has_images
 
-from ..checkpoint import run_folder
 from ..devices import to_device
-from .evaluate import load_policy, resolve_checkpoint
+from .evaluate import dataset_of, load_policy, resolve_checkpoint
 
 
 class BCExpert:
@@ -37,18 +36,6 @@ class BCExpert:
         with torch.no_grad():
             a = self.policy(b["images"], b["proprio"], b["goal"])
         return self.obs.action(a)[0]
-
-
-def dataset_of(checkpoint: Path, cfg: dict) -> Path:
-    """The demos a checkpoint's observation pipeline comes from: the run's --demos, else the copy of their
-    manifest, stats and index kept in RUN/dataset (a run stays usable when the shards move). A relative --demos
-    (a shipped policy's `dataset`) is relative to the run folder."""
-    run = run_folder(checkpoint)
-    demos = Path(cfg["demos"])
-    demos = demos if demos.is_absolute() else run / demos
-    if (demos / "manifest.json").exists():
-        return demos
-    return run / "dataset"
 
 
 def load_expert(path: str) -> BCExpert:

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from dpr_data.loaders import ShardRoot, bc_loader, rebuilt
+from dpr_data.shards.manifest import write_json_atomic
 
 from ..checkpoint import (
     keep_dataset_metadata,
@@ -35,7 +36,6 @@ from ..checkpoint import (
     resume_mismatch,
     save_checkpoint,
     saved_config,
-    write_json_atomic,
 )
 from ..devices import bf16_autocast, resolve_device, to_device
 from ..errors import check_finite_loss, check_finite_weights

@@ -93,7 +93,7 @@ def load_rlpd(path: str) -> StateExpert:
 
 def evaluate_run(cmd) -> tuple[dict, Path]:
     """`dpr-train eval --policy RUN` on a dapg run: state envs, seeds disjoint from the demos'."""
-    from ..devices import resolve_device
+    from ..devices import resolve_device, torch_threads
 
     opts = cmd.evaluation
     if opts.end_at_success or opts.seeds != "held-out":
@@ -108,15 +108,13 @@ def evaluate_run(cmd) -> tuple[dict, Path]:
     device = resolve_device(cmd.device) if opts.sim_backend == "physx_cuda" else torch.device("cpu")
     n = opts.workers if opts.sim_backend == "physx_cpu" else opts.episodes
     envs = make_envs(cfg["task"], cfg["control_mode"], horizon, n, opts.sim_backend, device)
-    threads = torch.get_num_threads()
     try:
         if envs.act_dim != int(cfg["act_dim"]):
             raise DataError(f"{ckpt}: the policy outputs {cfg['act_dim']}-D actions, but {cfg['task']} in "
                             f"{cfg['control_mode']} takes {envs.act_dim}-D actions")
-        torch.set_num_threads(1)  # as in training's evaluations: the same floats, so the same episodes
-        res = run_eval(policy.to(device), envs, seeds, device, horizon, cmd.progress, desc=f"eval {cfg['task']}")
+        with torch_threads(1):  # as in training's evaluations: the same floats, so the same episodes
+            res = run_eval(policy.to(device), envs, seeds, device, horizon, cmd.progress, desc=f"eval {cfg['task']}")
     finally:
-        torch.set_num_threads(threads)  # a caller in the same process keeps its own
         envs.close()
     res.update(task=cfg["task"], checkpoint=str(ckpt), iteration=cfg.get("iteration"), algo=cfg["algo"],
                eval_seed=opts.eval_seed, sim_backend=opts.sim_backend, workers=opts.workers)

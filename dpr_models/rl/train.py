@@ -29,6 +29,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from dpr_data.shards.manifest import write_json_atomic
+
 from ..checkpoint import (
     keep_dataset_metadata,
     link,
@@ -37,7 +39,6 @@ from ..checkpoint import (
     prune_checkpoints,
     refuse_other_run,
     resume_mismatch,
-    write_json_atomic,
 )
 from ..devices import resolve_device
 from . import ppo

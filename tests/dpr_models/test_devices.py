@@ -46,3 +46,16 @@ def test_bf16_autocast_warns_only_where_it_would_be_emulated(monkeypatch, caplog
         monkeypatch.setattr(devices, "cpu_computes_bf16", lambda: True)
         devices.bf16_autocast(cpu, True)
         assert caplog.text == ""
+
+
+def test_torch_threads_sets_the_count_inside_and_gives_the_callers_back_even_on_an_error():
+    torch_threads = devices.torch_threads
+    before = torch.get_num_threads()
+    with torch_threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    with pytest.raises(RuntimeError), torch_threads(1):
+        raise RuntimeError("a failed evaluation")
+    assert torch.get_num_threads() == before
+    with torch_threads(None):  # a GPU evaluation: left as it is
+        assert torch.get_num_threads() == before

@@ -83,6 +83,50 @@ def rgbd_dir(tmp_path_factory):
     return out / "PickCube-v0"
 
 
+def test_demos_depth_as_zstd_holds_the_same_values_for_every_reader(rgbd_dir, tmp_path, monkeypatch):
+    """convert-demos --depth --depth-codec zstd: <cam>.depth.npy.zst members; the BC loader gives the PNG build's
+    batches bit for bit; verify and the card read it (the card's snippet decodes it, run here); a rerun with the
+    other coding is refused by name; the option without --depth is one line."""
+    import runpy
+
+    from dpr_data.cards.card import write_card
+    from dpr_data.errors import ConfigError, OutputError
+    from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
+    from dpr_data.shards.preview import write_preview
+    from dpr_data.shards.verify import verify
+    from dpr_data.shards.writer import iter_tar_samples
+
+    out = tmp_path / "z"
+    convert_demos(ConvertDemosConfig(file=MS2, out=out, depth=True, depth_codec="zstd", progress=False))
+    task = out / "PickCube-v0"
+    shard = sorted((task / "train").glob("*.tar"))[0]
+    _, members = next(iter(iter_tar_samples(shard)))
+    assert {"base_camera.depth.npy.zst", "hand_camera.depth.npy.zst"} <= set(members)
+    assert not any(k.endswith("depth.png") for k in members)
+    for kw in (dict(depth=True), dict(depth=True, shift=4, seed=3)):
+        want = next(iter(bc_loader(rgbd_dir, "train", batch_size=8, shuffle=False, **kw)))
+        got = next(iter(bc_loader(task, "train", batch_size=8, shuffle=False, **kw)))
+        assert got["key"] == want["key"] and torch.equal(got["images"], want["images"])
+    assert verify(task).ok
+    write_preview(task, tmp_path / "preview.png")
+    card = write_card(task).read_text()
+    assert "zstandard.decompress" in card and "base_camera_depth = np.load" in card
+    snippet = card.split("With plain `webdataset`")[1].split("```python")[1].split("```")[0]
+    monkeypatch.chdir(task)  # the card's URLs are relative to the dataset's folder
+    ns = runpy.run_path(str(_write(tmp_path / "snippet.py", snippet.replace("for sample in", "for sample in list(")
+                                   .replace("shardshuffle=False):", "shardshuffle=False))[:1]:"))))
+    assert ns["base_camera_depth"].dtype == np.uint16 and ns["base_camera_depth"].shape == (128, 128)
+    with pytest.raises(OutputError, match="depth_codec: 'zstd' -> 'png' \\(the default\\)"):
+        convert_demos(ConvertDemosConfig(file=MS2, out=out, depth=True, progress=False))
+    with pytest.raises(ConfigError, match="--depth-codec zstd codes the stored depth: add --depth"):
+        ConvertDemosConfig(file=MS2, out=out, depth_codec="zstd")
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
 def test_random_shift_moves_each_view_alone_and_its_depth_with_it(rgbd_dir):
     from dpr_data.loaders.bc import random_shift
 

@@ -59,6 +59,7 @@ def test_it_replays_its_recorded_held_out_episodes_ending_at_their_first_success
 
     from dpr_data.loaders import OnlineObservations
     from dpr_models.bc.evaluate import load_policy, run_episodes
+    from dpr_models.devices import torch_threads
 
     recorded = json.loads((POLICY / "eval-heldout-seed1.json").read_text())
     eps = recorded["per_episode"]
@@ -66,9 +67,9 @@ def test_it_replays_its_recorded_held_out_episodes_ending_at_their_first_success
     policy, _ = load_policy(POLICY / "checkpoints" / "best")
     obs = OnlineObservations(POLICY / "dataset")
     env = obs.make_env(recorded["max_episode_steps"])
-    torch.set_num_threads(1)  # as the evaluation ran (one thread per env process)
-    try:
-        got, _ = run_episodes(policy, obs, env, [e["seed"] for e in pick], torch.device("cpu"), end_at_success=True)
+    try:  # one thread, as the evaluation ran (one per env process); the test process keeps its own count after
+        with torch_threads(1):
+            got, _ = run_episodes(policy, obs, env, [e["seed"] for e in pick], torch.device("cpu"), end_at_success=True)
     finally:
         env.close()
     # The same machine gives the same episode per seed; another CPU's kernels (with AVX512-BF16 or without: oneDNN's
