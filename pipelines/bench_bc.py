@@ -10,21 +10,19 @@ process:
 - frozen: the encoder fixed, run at every step (forward only);
 - frozen-cached: the encoder's features computed once (their build time reported apart) and batched in place of
   the images (`--encoder-mode frozen` with the feature cache, the default for a frozen encoder).
-Prints samples/s of each and its ratio to finetune (target, issue 27: frozen-cached >= 20x finetune).
+Prints samples/s of each and its ratio to finetune (target: frozen-cached >= 20x finetune).
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tables import print_table  # noqa: E402
+from dpr_data.tables import print_table
 
 
 def steps_per_s(loader, policy, steps: int, device: torch.device, bf16: bool) -> float:

@@ -35,8 +35,7 @@ from pathlib import Path
 import psutil
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-from tables import print_table  # noqa: E402
+from dpr_data.tables import print_table
 
 # --- the approaches (each runs in a child process: `--run NAME`) -------------------------------------
 

@@ -19,7 +19,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from plot_runs import curve, plot_curves, print_summary, summary  # noqa: E402
 
 TARGET = 0.9

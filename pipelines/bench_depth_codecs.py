@@ -27,12 +27,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_loaders import make_shards, shard_urls  # noqa: E402
-from tables import print_table  # noqa: E402
+from bench_loaders import make_shards, shard_urls  # a sibling script: python puts pipelines/ on the path
 
 from dpr_data.scannet.sample import sensor_noise  # noqa: E402
+from dpr_data.tables import print_table
 
 
 def load_depth(frames: int, work: Path) -> list[np.ndarray]:

@@ -19,10 +19,8 @@ import os
 import statistics
 import subprocess
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tables import print_table  # noqa: E402
+from dpr_data.tables import print_table
 
 
 def _child(approach: str, task: str, size: int, rebuilds: int) -> None:

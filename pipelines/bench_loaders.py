@@ -25,8 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tables import print_table  # noqa: E402
+from dpr_data.tables import print_table
 
 HERE = Path(__file__).resolve().parent
 

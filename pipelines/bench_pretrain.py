@@ -17,11 +17,9 @@ import argparse
 import csv
 import shutil
 import statistics
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tables import print_table  # noqa: E402
+from dpr_data.tables import print_table
 
 
 def main() -> None:

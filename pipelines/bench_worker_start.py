@@ -15,13 +15,10 @@ import argparse
 import multiprocessing
 import os
 import statistics
-import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tables import print_table  # noqa: E402
+from dpr_data.tables import print_table
 
 HOLD_S = 0.5  # each worker holds its task this long, so every worker takes one
 

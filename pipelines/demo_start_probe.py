@@ -21,8 +21,7 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tables import print_table  # noqa: E402
+from dpr_data.tables import print_table
 
 
 def probe(run: Path, checkpoint: str, offsets: list[int], demos: int, steps: int, replay: bool = False) -> dict:

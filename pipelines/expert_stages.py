@@ -19,8 +19,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tables import print_table  # noqa: E402
+from dpr_data.tables import print_table
 
 
 def _flag(value) -> bool | None:

@@ -7,9 +7,9 @@
 #    against the CPU loader, 224 and 112 px;
 # 2. bench_pretrain on cuda (bf16): instance / moco / pixcontrast / pixpro / dpr (and pri3d on 1 worker) samples/s at 112 and 224, with augment=device-decode;
 # 3. a short dpr pretraining run on cuda through dpr-train's code path, resumed once (bf16, checkpoints);
-# 4. issue 11: 100 motion-planned PickCube-v1 demos, then `dpr-train dapg` on physx_cuda with 1024 GPU envs
+# 4. RL experts: 100 motion-planned PickCube-v1 demos, then `dpr-train dapg` on physx_cuda with 1024 GPU envs
 #    (target: >= 90% success on held-out seeds within 10 minutes), then its eval on GPU envs.
-# 5. issue 27: the visual BC recipe at the paper's 128x128 on CUDA: 300 PickCube-v1 demos from the shipped DAPG
+# 5. the visual policy: the visual BC recipe at the paper's 128x128 on CUDA: 300 PickCube-v1 demos from the shipped DAPG
 #    expert (two cameras), `dpr-train bc` (scratch ResNet18, proprio injection, random shift, bf16) for up to
 #    8 minutes with evaluations ended at first success, then its best checkpoint on 100 held-out seeds, and the
 #    frozen-feature cache's samples/s against finetuning (pipelines/bench_bc.py).

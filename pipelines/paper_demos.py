@@ -25,9 +25,7 @@ from pathlib import Path
 from dpr_data.errors import DprDataError
 from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
 from dpr_data.maniskill.convert import ConvertDemosConfig, convert_demos
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from shipped_experts import expert_for  # noqa: E402
+from dpr_models.shipped import expert_for
 
 COLLECT = {"PickCube-v1": 1000, "StackCube-v1": 1000, "PickSingleYCB-v1": 6500}
 MS2_SOFT_BODY = ("Fill-v0", "Hang-v0", "Excavate-v0")

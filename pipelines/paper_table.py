@@ -41,8 +41,7 @@ from typing import Literal
 import numpy as np
 import tyro
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from shipped_experts import expert_for  # noqa: E402
+from dpr_models.shipped import expert_for
 
 # ManiSkill 2's soft-body tasks: their demos come from ManiSkill 2 files (--ms2-dir, convert-demos); ManiSkill 2's
 # soft-body simulator needs CUDA and ManiSkill 2 itself, so their policies are trained here but not evaluated

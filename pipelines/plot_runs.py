@@ -15,8 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from tables import print_table  # noqa: E402
+from dpr_data.tables import print_table
 
 COLUMNS = ("env_steps", "seconds", "success_rate")  # a dapg run's metrics.csv
 BC_COLUMNS = ("epoch", "success_rate")  # a bc run's (runs from before its `seconds` column plot without hours)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import shutil
 import sys
@@ -14,7 +15,19 @@ SHARED = Path(os.environ.get("DPR_SHARED", REPO.parent / "shared"))
 FIXTURES = SHARED / "fixtures"
 
 SCANNET_FIXTURE = FIXTURES / "scannet" / "scans" / "scene0707_00"
-sys.path.insert(0, str(REPO / "pipelines"))  # the reference port of ScanNet's reader
+
+
+def script(rel: str):
+    """A module of the repository outside the packages (pipelines/NAME.py, pipelines/reference/...), loaded from
+    its file once: the tests import scripts without putting pipelines/ on sys.path."""
+    name = "dpr_script_" + rel.removesuffix(".py").replace("/", "_")
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, REPO / rel)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module  # before it runs: its dataclasses look themselves up there
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
 
 if os.environ.get("PYTEST_XDIST_WORKER") is not None:
     # `make test` runs one pytest worker per core, and many tests start processes of their own: one OpenMP

@@ -11,7 +11,7 @@ modes with one flag.
 
 On CUDA torchvision.io.decode_jpeg runs nvjpeg on the whole batch; on the CPU it is libjpeg-turbo (the same
 library the CPU loader uses through OpenCV). Crops are resampled with roi_align (bilinear, adaptive sampling:
-an area average when shrinking, like the CPU path's INTER_AREA); depth is pooled exactly as pool_depth does
+an area average when shrinking, as the CPU path's pyramid of area halvings approximates); depth is pooled exactly as pool_depth does
 (mean of the valid pixels of each cell), from summed-area tables.
 """
 

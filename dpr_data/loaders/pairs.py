@@ -41,7 +41,7 @@ from .cells import ENCODER_STRIDE, feature_cells
 from .plan import ShardSpan
 from .pretrain import COLOR_MODES, VIEW1, VIEW2, augment_view
 from .root import ShardRoot, check_complete, check_kind
-from .stream import MAKE_UP_PASSES, dist_info, iter_span, one_thread_workers, resume_position
+from .stream import MAKE_UP_PASSES, STREAM_VERSION, dist_info, iter_span, one_thread_workers, resume_position
 
 log = logging.getLogger(__name__)
 MATCH_STRIDE = 4  # correspondences from every 4th pixel of frame a in x and y: ~19K points of a 640x480 frame
@@ -418,7 +418,7 @@ class PairLoader:
     def state_dict(self) -> dict:
         return {"epoch": self.epoch, "batches_done": self.batches_done, "seed": self.seed,
                 "batch_size": self.batch_size, "num_workers": self.num_workers, "world_size": self.world_size,
-                "left_out": sorted(self.left_out)}
+                "left_out": sorted(self.left_out), "stream": STREAM_VERSION}
 
     def load_state_dict(self, state: dict) -> None:
         """As ShardLoader.load_state_dict: the seed must match; mid-epoch the batch size, worker count, world size

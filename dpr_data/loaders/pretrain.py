@@ -11,11 +11,13 @@ Per batch (B samples, resolution R, feature map F = ceil(R / 32) for ResNet18: 4
 Cells: cell (i, j) of a view is where the encoder's cell is (cells.py: centred on view pixel 32 i, not at
 (i + 0.5) R / F), and its depth is pooled over the 32-pixel window around that centre.
 Augmentations (BYOL / PixPro recipe): random resized crop (scale configurable), horizontal flip p=0.5,
-colour jitter (0.4, 0.4, 0.2, 0.1) p=0.8 in a fixed order, grayscale p=0.2, Gaussian blur (view 1 p=1.0,
-view 2 p=0.1, sigma in [0.1, 2]), solarize (view 2 p=0.2). RGB and depth share the pixel grid (build-scannet
-aligned them), so one box serves both. This loader-side path runs on uint8 with OpenCV lookup tables, each step
-rounded as torchvision rounds uint8 images (about 3x faster than float32); augment.PhotometricAugment is the
-float32 version of the same steps (the two agree to under a grey level on average; tested).
+colour jitter (0.4, 0.4, 0.2, 0.1) p=0.8, grayscale p=0.2, Gaussian blur (view 1 p=1.0, view 2 p=0.1, sigma in
+[0.1, 2]), solarize (view 2 p=0.2). RGB and depth share the pixel grid (build-scannet aligned them), so one box
+serves both. The colour jitter is one colour matrix per view (color="twist", the default: brightness, contrast,
+saturation and a hue turn in YIQ, clamped once) or torchvision's clamped steps in a fixed order with hue through
+HSV (color="hsv", each step rounded as torchvision rounds uint8 images). This loader-side path runs on uint8;
+augment.PhotometricAugment is the float32 version of the same steps (the two agree to under a grey level on
+average; tested).
 """
 
 from __future__ import annotations
@@ -306,8 +308,10 @@ def draw_view(h: int, w: int, a: ViewAugment, resolution: int, rng: np.random.Ge
 
 
 def reduction(box: tuple[int, int, int, int], resolution: int) -> int:
-    """The power of two k <= 8 by which a crop can be shrunk before resizing it to `resolution` without going
-    under 1x: the largest with the crop's longer side >= k * resolution (1 when it shrinks less than 2x)."""
+    """The power of two k <= 8 by which a crop is shrunk before it is resized to `resolution`: the largest with the
+    crop's longer side >= k * resolution, so that side then shrinks by under 2x, bilinearly (1 when it shrinks by
+    less than 2x). The shorter side (at least 3/4 of the longer) may then be enlarged, by at most 4/3: a
+    slight blur along it, where shrinking by the shorter side would alias along the longer."""
     k = 1
     while k < 8 and max(box[2], box[3]) >= 2 * k * resolution:
         k *= 2
@@ -340,7 +344,7 @@ class Pyramid:
         """The finest level at or under 1/k: (its k, its image)."""
         have = max((j for j in self.levels if j <= k), default=None)
         if have is None:
-            raise ValueError(f"no level at or under 1/{k} (have {sorted(self.levels)})")
+            raise RuntimeError(f"no level at or under 1/{k} (have {sorted(self.levels)})")  # a caller's bug, not data
         while have < k:
             img = self.levels[have]
             hh, ww = img.shape[0] // 2, img.shape[1] // 2

@@ -90,6 +90,10 @@ def resume_position(loader, state: dict, mid_epoch: tuple[str, ...]) -> tuple[in
         raise ValueError("loader state: not a loader's (it needs whole numbers epoch and batches_done)")
     if state.get("seed", loader.seed) != loader.seed:
         raise ValueError(f"loader state is for seed {state['seed']}, this loader has seed {loader.seed}")
+    if state["batches_done"] and state.get("stream", 1) != STREAM_VERSION:
+        log.warning("loader state was taken mid-epoch by an earlier version of the stream (it drew its crops and "
+                    "shuffled otherwise): the rest of epoch %d is not the one that run would have seen (some samples "
+                    "may come twice, others not); later epochs are as before", state["epoch"])
     if state["batches_done"]:
         for k in mid_epoch:
             now = sorted(getattr(loader, k)) if k == "left_out" else getattr(loader, k)
@@ -103,6 +107,9 @@ def resume_position(loader, state: dict, mid_epoch: tuple[str, ...]) -> tuple[in
     return state["epoch"], state["batches_done"]
 
 
+# 2: samples shuffled as read and decoded after the shuffle, each view's draws from one call (a mid-epoch state
+# of version 1 resumes with a warning: the rest of its epoch differs)
+STREAM_VERSION = 2
 MAKE_UP_PASSES = 2  # extra passes over the rank's share a worker may read to make up for undecodable samples
 
 
@@ -326,7 +333,7 @@ class ShardLoader:
     def state_dict(self) -> dict:
         return {"epoch": self.epoch, "batches_done": self.batches_done, "seed": self.seed,
                 "batch_size": self.batch_size, "num_workers": self.num_workers, "world_size": self.world_size,
-                "mode": self.mode, "left_out": sorted(self.left_out)}
+                "mode": self.mode, "left_out": sorted(self.left_out), "stream": STREAM_VERSION}
 
     def load_state_dict(self, state: dict) -> None:
         """Resume where `state` was taken. The seed must match; mid-epoch the batch size, worker count, world

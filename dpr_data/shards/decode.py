@@ -67,9 +67,10 @@ def decode_jpeg(data: bytes, reduce: int = 1, ext: str = "jpg", size: tuple[int,
     that libjpeg only warns about (truncated, corrupt entropy-coded segments) is a DecodeError too. `reduce` in
     JPEG_REDUCTIONS decodes in the DCT domain at that fraction of the size (scaled IDCT: output pixel i is the
     mean-like filter of source pixels [reduce i, reduce (i + 1))), several times cheaper than decoding in full
-    and resizing. `size`: the (H, W) the full-size image must have (the frame's depth), else a DecodeError."""
-    if reduce not in JPEG_REDUCTIONS:
-        raise ValueError(f"reduce must be one of {JPEG_REDUCTIONS}, got {reduce}")
+    and resizing. EXIF orientation is not applied and CMYK JPEGs are refused (OpenCV did both): the builders
+    write plain RGB JPEGs. `size`: the (H, W) the full-size image must have (the frame's depth), else a DecodeError."""
+    if reduce not in JPEG_REDUCTIONS:  # a caller's bug, not damaged data (which the loaders skip)
+        raise RuntimeError(f"reduce must be one of {JPEG_REDUCTIONS}, got {reduce}")
     try:
         if reduce == 1:
             img = simplejpeg.decode_jpeg(data, "RGB")

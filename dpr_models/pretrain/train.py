@@ -13,6 +13,7 @@ import json
 import logging
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -46,7 +47,8 @@ def _init_distributed(device: torch.device) -> tuple[int, int]:
 
 def run_color(cfg: PretrainConfig, ckpts: Path) -> str:
     """The colour jitter the run makes its views with: --color, but a run resumed from before that option (its
-    saved options lack it) goes on with the HSV steps it used."""
+    saved options lack it) goes on with the HSV steps it used; train() saves that choice in the run's options, so
+    its later resumes are asked for --color hsv by name."""
     if cfg.resume and (ckpts / "last").exists() and "color" not in saved_config(ckpts / "last"):
         return "hsv"
     return cfg.color
@@ -64,7 +66,8 @@ def train(cfg: PretrainConfig) -> dict:
     model, ddp = distribute(make_model(cfg).to(device), world)
     optimizer = LARS([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
     refuse_other_run(out, "pretrain")
-    color = run_color(cfg, ckpts)
+    cfg = replace(cfg, color=run_color(cfg, ckpts))  # saved with the run: a later resume is held to it by name
+    color = cfg.color
     common = dict(batch_size=cfg.batch_size // world, resolution=cfg.low_resolution, seed=cfg.seed,
                   num_workers=cfg.num_workers, rank=rank, world_size=world, pin_memory=device.type == "cuda",
                   normalize=False, color=color)

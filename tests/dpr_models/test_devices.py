@@ -50,6 +50,8 @@ def test_bf16_autocast_warns_only_where_it_would_be_emulated(monkeypatch, caplog
 
 def test_torch_threads_sets_the_count_inside_and_gives_the_callers_back_even_on_an_error():
     torch_threads = devices.torch_threads
+    outside = torch.get_num_threads()
+    torch.set_num_threads(2)  # so that setting 1 inside changes something, on any machine
     before = torch.get_num_threads()
     with torch_threads(1):
         assert torch.get_num_threads() == 1
@@ -59,3 +61,4 @@ def test_torch_threads_sets_the_count_inside_and_gives_the_callers_back_even_on_
     assert torch.get_num_threads() == before
     with torch_threads(None):  # a GPU evaluation: left as it is
         assert torch.get_num_threads() == before
+    torch.set_num_threads(outside)

@@ -1,9 +1,10 @@
-"""pipelines/tables.py: the benchmark scripts' one table printer."""
+"""dpr_data/tables.py: the benchmark scripts' one table printer."""
 
 from __future__ import annotations
 
 import pytest
-from tables import format_table  # pipelines/ is on sys.path (tests/conftest.py)
+
+from dpr_data.tables import format_table
 
 
 def test_columns_align_and_markdown_has_one_row_per_row():

@@ -110,6 +110,17 @@ def test_resume_mid_epoch_continues_exactly(shards, workers):
         other.load_state_dict(state)  # which samples were seen depends on the worker split
 
 
+def test_a_mid_epoch_state_of_an_earlier_stream_resumes_with_a_warning(shards, caplog):
+    L = pretrain_loader(shards, "train", batch_size=2, resolution=32, seed=1)
+    state = {k: v for k, v in L.state_dict().items() if k != "stream"}  # as the stream before version 2 saved it
+    assert L.state_dict()["stream"] == 2
+    L.load_state_dict({**state, "batches_done": 2})
+    assert "earlier version of the stream" in caplog.text and L.batches_done == 2
+    caplog.clear()
+    L.load_state_dict(state)  # at an epoch boundary: nothing differs
+    assert "earlier version" not in caplog.text
+
+
 def corrupt_copy(shards, dst, index: int, jpg) -> tuple:
     """A copy of the build whose first train shard has sample `index`'s jpg replaced by jpg(old bytes)."""
     import shutil
@@ -436,7 +447,7 @@ def test_a_jpeg_decoded_at_a_fraction_of_its_size_is_the_area_average_of_the_ful
                 decode_jpeg(bad, k)
     with pytest.raises(DecodeError, match=r"depth \(240, 321\) and rgb \(240, 320\) differ in size"):
         decode_jpeg(data, 2, size=(240, 321))
-    with pytest.raises(ValueError, match="reduce must be one of"):
+    with pytest.raises(RuntimeError, match="reduce must be one of"):
         decode_jpeg(data, 3)
 
 

@@ -236,7 +236,9 @@ def test_fraction_is_deterministic_and_nested():
 
 
 def test_exported_scans_build_like_sens_files(sample_source, tmp_path):
-    from reference.scannet_sensordata import export_scan
+    from tests.conftest import script
+
+    export_scan = script("pipelines/reference/scannet_sensordata.py").export_scan
 
     src = tmp_path / "exported"
     sid = "scene0000_00"

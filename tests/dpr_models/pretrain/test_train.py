@@ -270,6 +270,21 @@ def test_resuming_a_finished_run_says_there_is_nothing_to_do(shards, tmp_path, c
     assert "already trained to step 1; nothing to do" in out and "nan" not in out, out
 
 
+def test_a_run_from_before_the_color_option_keeps_the_hsv_steps_over_every_resume(shards, tmp_path):
+    run = tmp_path / "old"
+    train(cfg(shards, run, max_steps=2))
+    for f in {p.resolve() for p in [run / "config.json", *(run / "checkpoints").glob("*/config.json")]}:  # as saved
+        # before the option (last is a link to one of them)
+        options = json.loads(f.read_text())
+        options.pop("color")
+        f.write_text(json.dumps(options))
+    train(cfg(shards, run, max_steps=3, resume=True))  # goes on with hsv, and says so in its options now
+    assert json.loads((run / "checkpoints" / "last" / "config.json").read_text())["color"] == "hsv"
+    with pytest.raises(ValueError, match=r"--color twist \(the run has hsv\)"):
+        train(cfg(shards, run, max_steps=4, resume=True))
+    train(cfg(shards, run, max_steps=4, resume=True, color="hsv"))
+
+
 def test_a_run_from_before_the_color_option_resumes_with_the_hsv_steps_it_used(shards, tmp_path):
     from dpr_models.pretrain.train import run_color
 

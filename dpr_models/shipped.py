@@ -1,6 +1,7 @@
-"""The state experts shipped in experts/<task>/ (small `dpr-train dapg` run folders), as collect-demos arguments.
+"""The state experts shipped in a source checkout's experts/<task>/ (small `dpr-train dapg` run folders), as
+collect-demos arguments.
 
-    from shipped_experts import expert_for
+    from dpr_models.shipped import expert_for
     expert_for("PickCube-v1")   # "rlpd:/repo/experts/PickCube-v1" (the prefix follows the algorithm that made it)
 """
 

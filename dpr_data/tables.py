@@ -1,4 +1,4 @@
-"""The one table printer of the benchmark scripts: aligned text for a terminal, or a Markdown table for the README.
+"""The one table printer of the benchmark scripts (pipelines/): aligned text for a terminal, or a Markdown table for the README.
 
     print_table(["approach", "frames/s", "vs dpr"], [["dpr", "41.2", "1.00x"], ["official", "12.0", "3.43x"]])
 
