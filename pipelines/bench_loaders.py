@@ -56,23 +56,11 @@ def shard_urls(out: Path) -> list[str]:
 
 
 def floor(out: Path, n: int) -> float:
-    import cv2
-
-    from dpr_data.shards.decode import decode_member
-    from dpr_data.shards.depth_codec import depth_member
-    from dpr_data.shards.writer import iter_tar_samples
-
-    cv2.setNumThreads(1)
-    t, k = time.perf_counter(), 0
-    for url in shard_urls(out):
-        for _, m in iter_tar_samples(url):
-            decode_member("jpg", m["jpg"])
-            ext = depth_member(m)
-            decode_member(ext, m[ext])
-            k += 1
-            if k == n:
-                return k / (time.perf_counter() - t)
-    return k / (time.perf_counter() - t)
+    """samples/s of the decode floor over the first n samples."""
+    chunks, t = floor_chunks(out, 1), time.perf_counter()
+    for _ in range(n):
+        next(chunks)
+    return n / (time.perf_counter() - t)
 
 
 def depth_bytes(*outs: Path) -> str:
