@@ -30,7 +30,7 @@ class DemosOutput:
     """--engine ray: the cluster (HOST:PORT, ray://HOST:PORT, auto; else RAY_ADDRESS; else a local Ray)."""
     depth_codec: Literal["png", "zstd"] = "png"
     """With --depth, how each camera's depth is stored: png (<cam>.depth.png, a 16-bit PNG) or zstd
-    (<cam>.depth.npy.zst, a uint16 .npy under zstd: smaller and 4-6x faster to decode; the same values)."""
+    (<cam>.depth.npy.zst, a uint16 .npy under zstd: smaller and faster to decode; the same values)."""
     shard_max_samples: int = 2000
     """At most this many steps per shard."""
     shard_max_bytes: int = 256 * 2**20

@@ -82,8 +82,8 @@ class PretrainConfig:
     The same seed draws the same boxes and parameters in every mode."""
     color: Literal["twist", "hsv"] = "twist"
     """The colour jitter: twist (brightness, contrast, saturation and hue as one colour matrix per view, as DALI's
-    ColorTwist: one pass) or hsv (torchvision's clamped steps, hue through HSV: about 4x the CPU time). Runs from
-    before this option resume with hsv, which they used."""
+    ColorTwist: one pass) or hsv (torchvision's clamped steps, hue through HSV: several passes). Runs from before
+    this option resume with hsv, which they used."""
     seed: int = 0
     """Seeds the model initialisation and the data order."""
     bf16: bool = True

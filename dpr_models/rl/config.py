@@ -63,8 +63,7 @@ class RLConfig:
     lr: float = 3e-4
     """Adam learning rate of every network."""
     policy_lr: float = 0.0
-    """Adam learning rate of the policy alone (0: --lr), to fine-tune a warm start gently (StackCube's DART warm
-    start: a first PPO step moves it by a KL of 0.014 at 3e-4, 0.002 at 1e-4)."""
+    """Adam learning rate of the policy alone (0: --lr): a lower one fine-tunes a warm-started policy gently."""
     policy_activation: Literal["auto", "tanh", "relu"] = "auto"
     """The policy MLP's activation: auto is Tanh for PPO's policy (mjrl's gaussian_mlp) and ReLU for SAC's; relu
     gives PPO's policy the layers that fit StackCube's demos more closely in the warm start."""
@@ -101,8 +100,7 @@ class RLConfig:
     rather than the task's horizon (RFCL's dynamic time limits: an episode one step from success does not run 200
     steps); 0: the task's horizon."""
     demo_horizon_min: int = 40
-    """The shortest time limit of a demo-started episode (StackCube's warm-started policy, one step from success,
-    succeeded after 0-30 steps)."""
+    """The shortest time limit of a demo-started episode (with --demo-horizon-ratio)."""
     reverse_step: int = 5
     """Steps a demo's start moves back once mastered (reverse)."""
     reverse_threshold: float = 0.75
@@ -129,9 +127,8 @@ class RLConfig:
     target_kl: float = 0.1
     """Stop an iteration's epochs once the approximate KL passes this (0: never)."""
     init_log_std: float = -2.0
-    """Log standard deviation of the policy's exploration noise at the start (after the warm start too). In
-    pd_ee_delta_pose the demos' actions have a std of 0.01-0.13 in the arm dimensions: ManiSkill PPO's -0.5
-    (std 0.6) drowns a warm-started policy (PickCube-v1: 2% after 140K steps, against 44% at 240K with -2)."""
+    """Log standard deviation of the policy's exploration noise at the start (after the warm start too); keep it
+    near the spread of the demos' actions, or the noise drowns a warm-started policy."""
     value_warmup: int = 0
     """PPO iterations (dapg, ppo) in which only the value function learns: the warm-started policy collects their
     rollouts unchanged while the value fits their returns, so the first policy updates weigh actions by a trained
