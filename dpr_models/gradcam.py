@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from matplotlib import colormaps
 
-from dpr_data.loaders import DecodeError, ShardLoader, decode_member, frame_members
+from dpr_data.loaders import ShardLoader, decode_jpeg, decode_member, frame_members
 
 from .devices import resolve_device
 from .encoders import resnet18_encoder, resolve_encoder_weights
@@ -86,11 +86,9 @@ class FrameTransform:
 
     def __call__(self, key: str, members: dict[str, bytes], rng: np.random.Generator) -> dict:
         depth_ext = frame_members(members)
-        rgb = decode_member("jpg", members["jpg"])
         raw = decode_member(depth_ext, members[depth_ext])  # uint16, depth_unit metres per step
+        rgb = decode_jpeg(members["jpg"], size=raw.shape)  # refused unless on the depth's grid
         unit = float(decode_member("json", members["json"]).get("depth_unit", 0.001))
-        if raw.shape != rgb.shape[:2]:
-            raise DecodeError(f"depth {raw.shape} and rgb {rgb.shape[:2]} differ in size")
         interp = cv2.INTER_AREA if min(rgb.shape[:2]) > self.resolution else cv2.INTER_LINEAR
         # nearest for depth: interpolating across an invalid (0) pixel would invent depths
         depth = _square(raw, self.resolution, cv2.INTER_NEAREST).astype(np.float32) * unit

@@ -26,7 +26,7 @@ from ..errors import DprDataError as DataError  # what a bad path or manifest ra
 # Names are imported on first use (PEP 562), so importing a light submodule (dpr-data's CLI reads doctor.py's
 # options) never pulls in torch.
 _WHERE = {
-    "bc_loader": ".bc", "check_has_images": ".bc", "DecodeError": "..shards.decode", "decode_member": "..shards.decode", "frame_members": "..shards.decode", "FinishViews": ".device",
+    "bc_loader": ".bc", "check_has_images": ".bc", "DecodeError": "..shards.decode", "decode_jpeg": "..shards.decode", "decode_member": "..shards.decode", "frame_members": "..shards.decode", "FinishViews": ".device",
     "OnlineObservations": ".online", "check_action_size": ".online", "check_task": ".online",
     "make_state_env": ".online", "pair_loader": ".pairs", "PairLoader": ".pairs", "pretrain_loader": ".pretrain", "location": ".root", "ShardRoot": ".root", "fingerprint": ".root", "rebuilt": ".root", "FeatureTable": ".features", "ShardLoader": ".stream",
     "ray_dataset": ".ray_data", "decode_sample": ".ray_data",

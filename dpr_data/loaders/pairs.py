@@ -35,7 +35,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..errors import DprDataError
 from ..geometry import correspondences
-from ..shards.decode import DecodeError, decode_member, frame_members
+from ..shards.decode import DecodeError, decode_jpeg, decode_member, frame_members
 from ..shards.manifest import SplitRecord
 from .cells import ENCODER_STRIDE, feature_cells
 from .plan import ShardSpan
@@ -254,10 +254,7 @@ class _PairStream(IterableDataset):
         depth_ext = frame_members(members)
         meta = decode_member("json", members["json"])
         raw = decode_member(depth_ext, members[depth_ext])
-        rgb = decode_member("jpg", members["jpg"])
-        if raw.shape != rgb.shape[:2]:
-            raise DecodeError(f"depth {raw.shape} and rgb {rgb.shape[:2]} differ in size")
-        return rgb, raw, meta
+        return decode_jpeg(members["jpg"], size=raw.shape), raw, meta  # a JPEG of another size than the depth: refused
 
     def _frames(self, needed: set[int]) -> dict[int, dict[str, bytes] | Exception]:
         """The members of the needed frames (one scene's), read span by span from their shards."""
