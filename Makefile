@@ -45,14 +45,14 @@ demo: $(STAMP)
 	$(BIN)/dpr-data build-scannet $(DEMO)/source $(DEMO)/scannet
 	$(BIN)/dpr-data verify $(DEMO)/scannet
 	$(BIN)/dpr-data inspect $(DEMO)/scannet --preview $(DEMO)/preview.png
-	$(BIN)/python pipelines/paper_table.py --preset demo --out $(DEMO) --scannet $(DEMO)/scannet
+	$(BIN)/python pipelines/recipes/paper_table.py --preset demo --out $(DEMO) --scannet $(DEMO)/scannet
 	$(BIN)/dpr-train gradcam --encoder $(DEMO)/pretrain/dpr --data $(DEMO)/scannet --out $(DEMO)/gradcam \
 	  --num-frames 4 --resolution 128
-	$(BIN)/python pipelines/sample_cards.py --work $(DEMO)
+	$(BIN)/python pipelines/recipes/sample_cards.py --work $(DEMO)
 	@echo "demo: results in $(DEMO)/table.md, $(DEMO)/plots/, $(DEMO)/bc/*/*/videos/, $(DEMO)/gradcam/, data_cards/"
 
 bench: $(STAMP)
-	$(BIN)/python pipelines/bench_build_scannet.py
+	$(BIN)/python pipelines/benchmarks/bench_build_scannet.py
 
 clean:
 	rm -rf $(DEMO) .pytest_cache

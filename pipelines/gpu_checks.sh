@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The GPU checks of issues 4 and 5 as one prepared run (about 6 minutes on one H100/H200), for the `device`
+# The GPU checks as one prepared run (about 6 minutes on one H100/H200), for the `device`
 # tool: run `bash tools/device-wheels.sh` here first, then on the GPU machine, carrying .whl:
 #     bash pipelines/gpu_checks.sh        (results in $OUT, or ./gpu_out when OUT is unset)
 # 1. bench_loaders --device cuda: the device halves (PhotometricAugment, DeviceViews with nvjpeg) on the GPU, with the
@@ -12,7 +12,7 @@
 # 5. the visual policy: the visual BC recipe at the paper's 128x128 on CUDA: 300 PickCube-v1 demos from the shipped DAPG
 #    expert (two cameras), `dpr-train bc` (scratch ResNet18, proprio injection, random shift, bf16) for up to
 #    8 minutes with evaluations ended at first success, then its best checkpoint on 100 held-out seeds, and the
-#    frozen-feature cache's samples/s against finetuning (pipelines/bench_bc.py).
+#    frozen-feature cache's samples/s against finetuning (pipelines/benchmarks/bench_bc.py).
 # CHECKS="loaders pretrain train dapg bc" picks sections (default: all; the dapg section alone is about 12 minutes,
 # the bc section about 12).
 set -uo pipefail
@@ -32,14 +32,14 @@ CHECKS=${CHECKS:-loaders pretrain train dapg bc}
 want() { case " $CHECKS " in *" $1 "*) return 0;; esac; return 1; }
 run() { local name=$1; shift; echo "== $name: $*"; timeout "${LIMIT:-150}" "$@" 2>&1 | grep -v '%|' | tee "$OUT/$name.txt"; }
 if want loaders; then
-run loaders224 $PY pipelines/bench_loaders.py --device "$DEVICE" --frames 200
-run loaders112 $PY pipelines/bench_loaders.py --device "$DEVICE" --frames 200 --resolution 112
+run loaders224 $PY pipelines/benchmarks/bench_loaders.py --device "$DEVICE" --frames 200
+run loaders112 $PY pipelines/benchmarks/bench_loaders.py --device "$DEVICE" --frames 200 --resolution 112
 fi
 want pretrain && for r in 112 224; do
-  run pretrain$r $PY pipelines/bench_pretrain.py --device "$DEVICE" --resolution $r --batch-size 256 --steps 12 \
+  run pretrain$r $PY pipelines/benchmarks/bench_pretrain.py --device "$DEVICE" --resolution $r --batch-size 256 --steps 12 \
     --augment device-decode --workers "$W" --frames 600 --methods instance moco pixcontrast pixpro dpr
   # pri3d's pair stream splits 600 anchors over the workers: one worker keeps two 256-pair batches per epoch
-  run pri3d$r $PY pipelines/bench_pretrain.py --device "$DEVICE" --resolution $r --batch-size 256 --steps 12 \
+  run pri3d$r $PY pipelines/benchmarks/bench_pretrain.py --device "$DEVICE" --resolution $r --batch-size 256 --steps 12 \
     --workers 1 --frames 600 --methods instance pri3d
 done
 D=bench_out/pretrain/shards-600
@@ -74,6 +74,6 @@ if want bc; then
   cp bench_out/gpu_bc/metrics.csv "$OUT/gpu_bc_metrics.csv" 2>/dev/null
   LIMIT=180 run bc_eval $PY -m dpr_models.cli eval --policy bench_out/gpu_bc --episodes 100 --eval-seed 1 \
     --workers "$W" --end-at-success --no-progress
-  LIMIT=180 run bc_bench $PY pipelines/bench_bc.py --demos bench_out/gpu_bc_demos/PickCube-v1 --device "$DEVICE"
+  LIMIT=180 run bc_bench $PY pipelines/benchmarks/bench_bc.py --demos bench_out/gpu_bc_demos/PickCube-v1 --device "$DEVICE"
 fi
 echo "gpu_checks: done; results in $OUT"

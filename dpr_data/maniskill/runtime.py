@@ -96,7 +96,7 @@ def keep_renderer(env) -> None:
     """Keep SAPIEN's renderer for the life of the process. SAPIEN frees it, and with it the BRDF lookup table it
     computes for the first picture (10-20 s of lavapipe on a CPU), when a process's last env goes, so the next env
     computes it again: an in-process evaluation every N epochs, or a test after a test. One empty render system
-    per render device holds it (`pipelines/bench_env_rebuild.py`); best effort: a device that cannot render is left
+    per render device holds it (`pipelines/diagnostics/bench_env_rebuild.py`); best effort: a device that cannot render is left
     alone. The renderer is then the process's for good: a child it forks must not build envs (the project's
     simulator workers come from the forkserver, dpr_data.engines.local, which never holds one)."""
     device = getattr(env.unwrapped, "_render_device", None)

@@ -4,7 +4,7 @@
   viewer shows it.
 - `zstd`: `depth.npy.zst`, a NumPy .npy file (its header names dtype and shape) compressed by Zstandard (level 3,
   with zstd's content checksum, as a PNG has its CRCs).
-  Measured by pipelines/bench_depth_codecs.py on 320x240 frames, one core: 0.65x the PNG's bytes on depth with
+  Measured by pipelines/benchmarks/bench_depth_codecs.py on 320x240 frames, one core: 0.65x the PNG's bytes on depth with
   sensor-like noise and 0.80x on the smooth sample, decoded 4-8x faster. Reading it anywhere takes numpy and a
   zstd decoder (python-zstandard; Python 3.14's compression.zstd):
 

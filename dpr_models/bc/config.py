@@ -56,7 +56,7 @@ class EvalOptions:
 RESUMABLE = ("resume", "progress", "device", "num_workers", "evaluation", "eval_every", "cache_features",
              "feature_cache")
 SHIFT = 4  # --random-shift's default with a trained encoder (pixels)
-# where and how a run ran, not what it computes: left out of a shipped policy's config (pipelines/ship_expert.py)
+# where and how a run ran, not what it computes: left out of a shipped policy's config (pipelines/recipes/ship_expert.py)
 MACHINE = ("out", "progress", "resume", "device", "feature_cache")
 
 

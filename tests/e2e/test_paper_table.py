@@ -1,4 +1,4 @@
-"""pipelines/paper_table.py end to end on demos converted from ManiSkill's own file (scratch: no ScanNet)."""
+"""pipelines/recipes/paper_table.py end to end on demos converted from ManiSkill's own file (scratch: no ScanNet)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from tests.conftest import script
 
 
 def test_grid_runs_tabulates_plots_and_resumes(ms3_demos, tmp_path, capsys):
-    GridConfig, main = (getattr(script("pipelines/paper_table.py"), n) for n in ("GridConfig", "main"))
+    GridConfig, main = (getattr(script("pipelines/recipes/paper_table.py"), n) for n in ("GridConfig", "main"))
 
     cfg = GridConfig(out=tmp_path / "grid", methods=("scratch", "supervised"), demos=ms3_demos.parent,
                      bc_args="--epochs 2 --eval-every 1 --episodes 1 --max-episode-steps 3 --no-progress --save-videos 0")
@@ -30,7 +30,7 @@ def test_grid_runs_tabulates_plots_and_resumes(ms3_demos, tmp_path, capsys):
 
 
 def test_the_papers_numbers_stand_beside_ours():
-    t = script("pipelines/paper_table.py")
+    t = script("pipelines/recipes/paper_table.py")
     PAPER_TABLE_I, PAPER_TASKS, paper_number = t.PAPER_TABLE_I, t.PAPER_TASKS, t.paper_number
 
     assert set(PAPER_TASKS) == {"PickCube", "StackCube", "PickSingleYCB", "Fill", "Hang", "Excavate"}
@@ -43,7 +43,7 @@ def test_the_papers_numbers_stand_beside_ours():
 
 def test_soft_body_tasks_come_from_ms2_files_and_are_trained_not_evaluated(tmp_path, capsys):
     import pytest
-    GridConfig, main = (getattr(script("pipelines/paper_table.py"), n) for n in ("GridConfig", "main"))
+    GridConfig, main = (getattr(script("pipelines/recipes/paper_table.py"), n) for n in ("GridConfig", "main"))
 
     from tests.dpr_data.maniskill.test_convert import MS2, _soft_body
 

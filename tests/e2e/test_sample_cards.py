@@ -17,7 +17,7 @@ from tests.conftest import FIXTURES, REPO
 def test_checked_in_sample_cards_are_current(tmp_path):
     if not (FIXTURES / "maniskill2").is_dir():
         pytest.skip(f"fixtures missing: {FIXTURES}")
-    r = subprocess.run([sys.executable, REPO / "pipelines" / "sample_cards.py", "--work", tmp_path / "work", "--dest",
+    r = subprocess.run([sys.executable, REPO / "pipelines" / "recipes" / "sample_cards.py", "--work", tmp_path / "work", "--dest",
                         tmp_path / "cards"], capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     for name in ("scannet-sample", "maniskill-sample"):
@@ -31,7 +31,7 @@ def test_checked_in_sample_cards_are_current(tmp_path):
         kept = re.sub(rb"/[^\s`'\"]*?/fixtures(?=/)", b"FIXTURES", kept)
         # manifest.json records the build's absolute source folder: its size and hash follow the clone
         fresh, kept = (re.sub(rb"\| `manifest.json` \|[^\n]*", b"", x) for x in (fresh, kept))
-        assert fresh == kept, f"data_cards/{name}/README.md is stale: run `python pipelines/sample_cards.py`"
+        assert fresh == kept, f"data_cards/{name}/README.md is stale: run `python pipelines/recipes/sample_cards.py`"
         # the preview by its pixels, exactly, not its PNG bytes (another zlib or libpng writes other bytes for the
         # same image)
         a, b = (cv2.imread(str(d / name / "samples.png"), cv2.IMREAD_UNCHANGED) for d in (tmp_path / "cards",

@@ -1,4 +1,4 @@
-"""pipelines/expert_stages.py on the shipped PickCube-v1 expert, as a user runs it."""
+"""pipelines/diagnostics/expert_stages.py on the shipped PickCube-v1 expert, as a user runs it."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 
 from tests.conftest import REPO
 
-SCRIPT = REPO / "pipelines" / "expert_stages.py"
+SCRIPT = REPO / "pipelines" / "diagnostics" / "expert_stages.py"
 EXPERT = REPO / "experts" / "PickCube-v1"
 
 

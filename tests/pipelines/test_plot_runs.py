@@ -1,4 +1,4 @@
-"""pipelines/plot_runs.py on the shipped PickCube-v1 expert's run, as a user runs it."""
+"""pipelines/recipes/plot_runs.py on the shipped PickCube-v1 expert's run, as a user runs it."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from PIL import Image
 
 from tests.conftest import REPO
 
-SCRIPT = REPO / "pipelines" / "plot_runs.py"
+SCRIPT = REPO / "pipelines" / "recipes" / "plot_runs.py"
 EXPERT = REPO / "experts" / "PickCube-v1"
 
 

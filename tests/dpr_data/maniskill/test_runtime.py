@@ -19,7 +19,7 @@ def _first_image(env) -> np.ndarray:
 
 def test_the_renderer_outlives_the_last_env_and_later_envs_render_the_same_pixels():
     """SAPIEN would free its renderer (and the BRDF table the first picture computes) with the process's last env;
-    make_env keeps one render system per device instead (pipelines/bench_env_rebuild.py measures the effect)."""
+    make_env keeps one render system per device instead (pipelines/diagnostics/bench_env_rebuild.py measures the effect)."""
     env = runtime.make_env("PickCube-v1", **CAMERA_ENV)
     device = str(env.unwrapped._render_device)
     first = _first_image(env)

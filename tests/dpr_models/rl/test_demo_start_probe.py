@@ -1,4 +1,4 @@
-"""pipelines/demo_start_probe.py on a dapg run, as a user runs it."""
+"""pipelines/diagnostics/demo_start_probe.py on a dapg run, as a user runs it."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 from dpr_models.rl.demos import DemoTransitions
 from tests.conftest import REPO
 
-SCRIPT = REPO / "pipelines" / "demo_start_probe.py"
+SCRIPT = REPO / "pipelines" / "diagnostics" / "demo_start_probe.py"
 
 
 def probe(*args):

@@ -1,6 +1,6 @@
 """Benchmark of `dpr-data collect-demos` against ManiSkill's own pipeline, in one run on one machine.
 
-    python pipelines/bench_collect_demos.py [--task StackCube-v1] [--trajectories 4]
+    python pipelines/benchmarks/bench_collect_demos.py [--task StackCube-v1] [--trajectories 4]
 
 StackCube-v1's default robot carries both cameras (base and hand, 128x128), so both pipelines render two
 views. Steps/s counts the recorded steps of the final pd_ee_delta_pose trajectories.
@@ -25,8 +25,6 @@ from pathlib import Path
 import h5py
 
 from dpr_data.tables import print_table
-
-HERE = Path(__file__).resolve().parent
 
 
 def timed(cmd: list[str], env: dict | None = None) -> float:

@@ -1,6 +1,6 @@
 """Benchmark of BC training: finetuned against frozen, and frozen with its features cached, in one run.
 
-    python pipelines/bench_bc.py --demos OUT/PickCube-v1 [--steps 20] [--batch-size 64] [--threads 2] [--bf16]
+    python pipelines/benchmarks/bench_bc.py --demos OUT/PickCube-v1 [--steps 20] [--batch-size 64] [--threads 2] [--bf16]
                                  [--device cuda]
 
 Each mode trains the paper's policy on the same train split with the trainer's own loader and loss

@@ -1,6 +1,6 @@
 """Copy the small part of a training run that acting needs into experts/ (committed with the repo).
 
-    python pipelines/ship_expert.py RUN [--dest experts]
+    python pipelines/recipes/ship_expert.py RUN [--dest experts]
 
 A `dpr-train dapg` run -> experts/<task>/: config.json, metrics.csv, eval.json (the best held-out evaluation),
 dataset/ (the demos' manifest, stats and index: held-out seeds), checkpoints/best/{policy.safetensors, config.json,
@@ -86,7 +86,7 @@ def ship(run: Path, dest: Path) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run", type=Path)
-    ap.add_argument("--dest", type=Path, default=Path(__file__).resolve().parents[1] / "experts")
+    ap.add_argument("--dest", type=Path, default=Path(__file__).resolve().parents[2] / "experts")
     a = ap.parse_args()
     print(ship(a.run, a.dest))
 

@@ -1,7 +1,7 @@
 """Benchmark of `dpr-data build-scannet` against ScanNet's official approach and the codec floor.
 
-    python pipelines/bench_build_scannet.py [--scenes 2] [--frames 1500] [--frame-skip 10] [--approaches NAME ...]
-    python pipelines/bench_build_scannet.py --ray-scheduling 2000     # units/s the Ray engine's driver schedules
+    python pipelines/benchmarks/bench_build_scannet.py [--scenes 2] [--frames 1500] [--frame-skip 10] [--approaches NAME ...]
+    python pipelines/benchmarks/bench_build_scannet.py --ray-scheduling 2000     # units/s the Ray engine's driver schedules
 
 Source: procedural ScanNet-layout scans (1296x968 JPEG colour, 640x480 zlib depth; 30 rendered frames per
 scan, repeated, so making it is quick while every frame costs the same to decode). Every approach runs in
@@ -34,7 +34,6 @@ from pathlib import Path
 
 import psutil
 
-HERE = Path(__file__).resolve().parent
 from dpr_data.tables import print_table
 
 # --- the approaches (each runs in a child process: `--run NAME`) -------------------------------------

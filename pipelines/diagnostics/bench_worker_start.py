@@ -1,6 +1,6 @@
 """Worker start-up: the project's forkserver (dpr_data.engines.local.worker_pool) against spawned workers.
 
-    python pipelines/bench_worker_start.py [--workers 2] [--repeats 3] [--task PickCube-v1] [--markdown]
+    python pipelines/diagnostics/bench_worker_start.py [--workers 2] [--repeats 3] [--task PickCube-v1] [--markdown]
 
 Each pool of `--workers` processes builds one ManiSkill state env per worker and resets it (what collect-demos,
 convert-demos' replays, BC evaluation and the RL env processes do first), and the time until every worker is

@@ -1,6 +1,6 @@
 """Benchmark of the pretraining stream against the decode floor and a naive webdataset pipeline.
 
-    python pipelines/bench_loaders.py [--frames 400] [--resolution 224] [--batch-size 64]
+    python pipelines/benchmarks/bench_loaders.py [--frames 400] [--resolution 224] [--batch-size 64]
 
 Source: build-scannet shards of a make-sample source (320x240 JPEG + 16-bit depth PNG), and the same frames built
 with --depth-codec zstd (depth.npy.zst). All run in this process, one core, over the same samples, in this one run:
@@ -26,8 +26,6 @@ import time
 from pathlib import Path
 
 from dpr_data.tables import print_table
-
-HERE = Path(__file__).resolve().parent
 
 
 def make_shards(work: Path, frames: int, depth_codec: str = "png", depth_noise: str = "none") -> Path:

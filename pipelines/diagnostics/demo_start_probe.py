@@ -2,7 +2,7 @@
 simulator state K steps before its first success, with the policy's mean action. Tells a warm start that
 fails at the task's end (StackCube: never letting cube A go) from one that fails earlier on.
 
-    python pipelines/demo_start_probe.py RUN [--checkpoint 000000|best|last] [--offsets 1,3,6,10,30]
+    python pipelines/diagnostics/demo_start_probe.py RUN [--checkpoint 000000|best|last] [--offsets 1,3,6,10,30]
                                              [--demos 10] [--steps 60] [--replay] [--out F.json] [--markdown]
 
 RUN is a `dpr-train dapg` run folder (its demos.safetensors, replayed with --demo-resets' states). The demos are

@@ -1,8 +1,8 @@
 """The paper's experiment grid: methods x tasks x seeds (x with/without proprioception), one command, resumable.
 
-    python pipelines/paper_table.py --preset demo  --out demo_out      # the built-in sample, minutes on a CPU
-    python pipelines/paper_table.py --preset tiny  --out runs/tiny     # every method, still on a CPU
-    python pipelines/paper_table.py --preset paper --out runs/paper --scannet SCANNET_OUT --demos DEMOS_OUT \\
+    python pipelines/recipes/paper_table.py --preset demo  --out demo_out      # the built-in sample, minutes on a CPU
+    python pipelines/recipes/paper_table.py --preset tiny  --out runs/tiny     # every method, still on a CPU
+    python pipelines/recipes/paper_table.py --preset paper --out runs/paper --scannet SCANNET_OUT --demos DEMOS_OUT \\
         --supervised-weights resnet18-imagenet.pth                     # the paper's settings (GPU)
 
 Stages (each a real `dpr-data` / `dpr-train` call, printed as its command line; finished ones are skipped,

@@ -1,6 +1,6 @@
 """Lossless codings of 16-bit depth, measured on the frames build-scannet writes: bytes per frame and decode time.
 
-    python pipelines/bench_depth_codecs.py [--frames 48] [--repeat 20]
+    python pipelines/benchmarks/bench_depth_codecs.py [--frames 48] [--repeat 20]
 
 Depth: the depth.png members of build-scannet shards of a make-sample source (320x240 uint16 millimetres), as
 rendered (smooth planes: the sample's ray caster) and with sensor-like noise added (below), since real sensor
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from bench_loaders import make_shards, shard_urls  # a sibling script: python puts pipelines/ on the path
+from bench_loaders import make_shards, shard_urls  # a sibling script: python puts its folder on the path
 
 from dpr_data.scannet.sample import sensor_noise  # noqa: E402
 from dpr_data.tables import print_table

@@ -1,6 +1,6 @@
 """Regenerate the cards of the built-in sample datasets in data_cards/.
 
-    python pipelines/sample_cards.py [--work demo_out] [--dest data_cards] [--demos-file FILE.h5]
+    python pipelines/recipes/sample_cards.py [--work demo_out] [--dest data_cards] [--demos-file FILE.h5]
 
 - scannet-sample: the procedural ScanNet-layout sample (`dpr-data make-sample`, defaults) built with
   `dpr-data build-scannet` defaults, exactly as `make demo` does (an existing WORK/scannet is reused).
@@ -25,7 +25,7 @@ from dpr_data.scannet.build import build_scannet
 from dpr_data.scannet.config import BuildScanNetConfig
 from dpr_data.scannet.sample import make_sample
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SHARED = Path(os.environ.get("DPR_SHARED", REPO.parent / "shared"))
 DEMOS_FILE = SHARED / "fixtures" / "maniskill2" / "PickCube-v0.rgbd.pd_ee_delta_pose.h5"
 

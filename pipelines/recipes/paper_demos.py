@@ -1,6 +1,6 @@
 """The paper's demonstration set, as one recipe.
 
-    python pipelines/paper_demos.py OUT [--workers 8] [--scale 0.01] [--ms2-dir DIR] [--ycb-expert dapg:RUN]
+    python pipelines/recipes/paper_demos.py OUT [--workers 8] [--scale 0.01] [--ms2-dir DIR] [--ycb-expert dapg:RUN]
                                         [--motion-planning]
 
 - PickCube-v1 1000 and StackCube-v1 1000 trajectories by the state experts shipped in experts/<task>/ (the

@@ -2,7 +2,7 @@
 stage flags (the boolean entries of ManiSkill's `info`: StackCube's is_cubeA_grasped, is_cubeA_on_cubeB, ...)
 was ever true, next to the success rate. A progress signal for a run still at 0% success.
 
-    python pipelines/expert_stages.py RUN [--checkpoint best|last] [--episodes 20] [--eval-seed 0] [--demos D]
+    python pipelines/diagnostics/expert_stages.py RUN [--checkpoint best|last] [--episodes 20] [--eval-seed 0] [--demos D]
                                           [--seeds heldout|train] [--out F.json]
 
 RUN is a `dpr-train dapg` run folder or a shipped expert (experts/<task>); episodes start from the demos'

@@ -1,7 +1,7 @@
 """Benchmark of the experts on one task: BC only, RL from scratch and demo-augmented RL, the same demos, seeds
 and budget; success rate on held-out seeds against env steps and wall time.
 
-    python pipelines/bench_dapg.py [--task PickCube-v1] [--demos DIR] [--trajectories 100] [--budget 1000000]
+    python pipelines/benchmarks/bench_dapg.py [--task PickCube-v1] [--demos DIR] [--trajectories 100] [--budget 1000000]
                                    [--algos dapg ppo rlpd sac] [--work bench_out/dapg] [--workers 2]
                                    [--eval-episodes 100] [--rl-args "--init-log-std -0.5"] [--report-only]
 
@@ -19,7 +19,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from plot_runs import curve, plot_curves, print_summary, summary  # noqa: E402
+from dpr_models.curves import curve, plot_curves, print_summary, summary
 
 TARGET = 0.9
 

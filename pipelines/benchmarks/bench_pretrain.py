@@ -1,6 +1,6 @@
 """Benchmark of pretraining throughput: every method against instance in the same run (the cost of each branch).
 
-    python pipelines/bench_pretrain.py [--steps 12] [--batch-size 32] [--resolution 112] [--device auto]
+    python pipelines/benchmarks/bench_pretrain.py [--steps 12] [--batch-size 32] [--resolution 112] [--device auto]
                                        [--augment loader|device|device-decode] [--workers 2] [--frames 200]
                                        [--methods instance moco pixcontrast pixpro pri3d dpr] [--streams-only]
 

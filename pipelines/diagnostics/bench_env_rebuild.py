@@ -1,7 +1,7 @@
 """Rendering env rebuilds in one process: `dpr_data.maniskill.runtime.make_env` (which keeps SAPIEN's renderer for
 the process's life) against plain `gym.make`.
 
-    python pipelines/bench_env_rebuild.py [--rebuilds 3] [--task PickCube-v1] [--image-size 128] [--markdown]
+    python pipelines/diagnostics/bench_env_rebuild.py [--rebuilds 3] [--task PickCube-v1] [--image-size 128] [--markdown]
 
 Each approach runs in a fresh process: it builds a camera env (`obs_mode="rgb"`, the recording env's kind), takes
 its first observation, closes and frees it, `--rebuilds` times in a row, as BC training's in-process evaluation
