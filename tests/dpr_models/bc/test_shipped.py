@@ -1,10 +1,9 @@
-"""The visual policy shipped in experts/PickCube-v1-bc/: its config is the documented command, it evaluates and acts
+"""The visual policy shipped in experts/PickCube-v1-bc/: its config is its recipe's command, it evaluates and acts
 as collect-demos' expert in the real simulator, and it replays its recorded held-out episodes."""
 
 from __future__ import annotations
 
 import json
-import re
 import shlex
 from pathlib import Path
 
@@ -15,26 +14,24 @@ from dpr_models.bc.config import MACHINE, BCConfig
 
 REPO = Path(__file__).resolve().parents[3]
 POLICY = REPO / "experts" / "PickCube-v1-bc"
-DOC = REPO / "README.md"
+RECIPE = POLICY / "recipe.sh"  # the commands that made it (the docs include this file)
 pytestmark = pytest.mark.skipif(not (POLICY / "config.json").is_file(), reason=f"no shipped policy at {POLICY}")
 
 
-def documented_command() -> list[str]:
-    text = DOC.read_text()
-    block = text[text.index("### The shipped visual policy"):]
-    lines = [m.group(1) for m in re.finditer(r"^(dpr-train bc --demos \S+ --out \S+ .*)$", block, re.M)]
-    assert len(lines) == 1, f"{DOC} gives {len(lines)} bc commands for the shipped policy"
-    return shlex.split(lines[0])[2:]
+def recipe_command() -> list[str]:
+    lines = [ln for ln in RECIPE.read_text().splitlines() if ln.startswith("dpr-train bc ")]
+    assert len(lines) == 1, f"{RECIPE} gives {len(lines)} bc commands for the shipped policy"
+    return shlex.split(lines[0], comments=True)[2:]
 
 
-def test_the_shipped_config_is_the_documented_command_and_holds_no_machine_paths():
+def test_the_shipped_config_is_its_recipes_command_and_holds_no_machine_paths():
     saved = json.loads((POLICY / "config.json").read_text())
-    cfg = tyro.cli(BCConfig, args=documented_command())
+    cfg = tyro.cli(BCConfig, args=recipe_command())
     for key, value in cfg.to_json().items():
         if key in ("demos", *MACHINE):
             assert key not in saved or (key == "demos" and saved[key] == "dataset"), key
             continue
-        assert saved[key] == value, f"{key} is {saved[key]!r} in config.json, {value!r} in {DOC.name}"
+        assert saved[key] == value, f"{key} is {saved[key]!r} in config.json, {value!r} in {RECIPE.name}"
     text = (POLICY / "config.json").read_text() + (POLICY / "checkpoints" / "best" / "config.json").read_text()
     assert "/work/" not in text and "/home/" not in text and "/tmp/" not in text
 

@@ -1,10 +1,9 @@
-"""The experts shipped in experts/<task>/: their config is the README's command, and collect-demos with them
+"""The experts shipped in experts/<task>/: their config is their recipe's command, and collect-demos with them
 writes successful trajectories in the real simulator."""
 
 from __future__ import annotations
 
 import json
-import re
 import shlex
 from pathlib import Path
 
@@ -18,12 +17,11 @@ SHIPPED = sorted(p.parent for p in (REPO / "experts").glob("*/config.json")
                  if json.loads(p.read_text()).get("kind") == "dpr-rl-expert")  # the visual policies: tests/dpr_models/bc
 
 
-def readme_command(task: str) -> list[str]:
-    text = (REPO / "README.md").read_text()
-    block = text[text.index("### Shipped experts"):]
-    lines = [m.group(1) for m in re.finditer(r"^(dpr-train dapg --task (\S+) .*)$", block, re.M) if m.group(2) == task]
-    assert len(lines) == 1, f"the README gives {len(lines)} commands for the {task} expert"
-    return shlex.split(lines[0])[2:]
+def recipe_command(expert: Path) -> list[str]:
+    """The training command in expert/recipe.sh, the commands that made it (the docs include that file)."""
+    lines = [ln for ln in (expert / "recipe.sh").read_text().splitlines() if ln.startswith("dpr-train dapg ")]
+    assert len(lines) == 1, f"{expert / 'recipe.sh'} gives {len(lines)} training commands"
+    return shlex.split(lines[0], comments=True)[2:]
 
 
 def test_the_rigid_task_experts_are_shipped():
@@ -31,17 +29,17 @@ def test_the_rigid_task_experts_are_shipped():
 
 
 @pytest.mark.parametrize("expert", SHIPPED, ids=lambda p: p.name)
-def test_shipped_config_is_the_readme_command(expert):
+def test_shipped_config_is_its_recipes_command(expert):
     from dpr_models.rl.train import _comparable  # options newer than the expert: what it did (no demo resets)
 
     saved = _comparable(json.loads((expert / "config.json").read_text()))
-    cfg = tyro.cli(RLConfig, args=readme_command(expert.name))
+    cfg = tyro.cli(RLConfig, args=recipe_command(expert))
     for key, value in _comparable(cfg.to_json()).items():
         if key in ("demos", "out", "progress", "resume"):
             continue
         if key == "control_mode" and value == "":
             continue  # '' is the demos' control mode, which config.json records resolved
-        assert saved[key] == value, f"{expert.name}: {key} is {saved[key]!r} in config.json, {value!r} in the README"
+        assert saved[key] == value, f"{expert.name}: {key} is {saved[key]!r} in config.json, {value!r} in recipe.sh"
     best = json.loads((expert / "checkpoints" / "best" / "state.json").read_text())["best"]
     assert (expert / "checkpoints" / "best" / "policy.safetensors").is_file() and best["success_rate"] > 0
 
