@@ -105,9 +105,10 @@ def test_run_gradcam_writes_the_grids_and_their_record(shards, encoder_file, tmp
     assert len(record["keys"]) == 3 and all(k.startswith("scene0011_00/") for k in record["keys"])  # the val scene
     assert record["pngs"]["gradcam-001.png"] == record["keys"][2:]
     assert record["config"]["resolution"] == 64
-    # same seed, same frames; the PNGs are reproducible byte for byte
+    # same seed, same frames: the same pictures, pixel for pixel
     again = run_gradcam(GradcamConfig(**{**vars(cfg), "out": tmp_path / "gc2"}))
-    assert [p.read_bytes() for p in again] == [p.read_bytes() for p in pngs]
+    assert [p.name for p in again] == [p.name for p in pngs]
+    assert all(np.array_equal(cv2.imread(str(a)), cv2.imread(str(b))) for a, b in zip(again, pngs))
 
 
 def test_the_depth_panel_shows_the_stored_depth(shards, encoder_file, tmp_path):

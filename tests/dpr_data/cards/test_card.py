@@ -6,6 +6,7 @@ import json
 import re
 
 import cv2
+import numpy as np
 import pytest
 import yaml
 from huggingface_hub import DatasetCard
@@ -67,9 +68,12 @@ def test_card_loads_and_states_the_manifest(carded):
 
 
 def test_card_is_reproducible(carded):
-    first = (carded / "README.md").read_bytes(), (carded / "samples.png").read_bytes()
+    """The same card again: its text byte for byte, its preview pixel for pixel (a PNG's bytes are the encoder's
+    business: another zlib writes the same pixels otherwise)."""
+    text, image = (carded / "README.md").read_bytes(), cv2.imread(str(carded / "samples.png"))
     write_card(carded)
-    assert ((carded / "README.md").read_bytes(), (carded / "samples.png").read_bytes()) == first
+    assert (carded / "README.md").read_bytes() == text
+    assert image is not None and np.array_equal(cv2.imread(str(carded / "samples.png")), image)
 
 
 def _check_cli(out, capsys) -> tuple[int, list[str]]:
