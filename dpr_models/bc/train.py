@@ -14,8 +14,6 @@
 
 from __future__ import annotations
 
-import csv
-import json
 import logging
 import time
 from pathlib import Path
@@ -32,7 +30,6 @@ from ..checkpoint import (
     link,
     load_checkpoint,
     prune_checkpoints,
-    refuse_other_run,
     resume_mismatch,
     save_checkpoint,
     saved_config,
@@ -41,6 +38,7 @@ from ..devices import bf16_autocast, resolve_device, to_device
 from ..errors import check_finite_loss, check_finite_weights
 from ..optim.schedules import cosine_lr
 from ..policy.policy import BCPolicy, build_policy
+from ..runs import RunFolder
 from .config import RESUMABLE, BCConfig
 from .evaluate import evaluate_checkpoint
 from .features import cached_features, split_exists
@@ -76,7 +74,8 @@ def train(cfg: BCConfig) -> dict:
     """Run (or resume) BC; returns the last epoch's metrics."""
     t0 = time.perf_counter()
     device = resolve_device(cfg.device)
-    out, ckpts = Path(cfg.out), Path(cfg.out) / "checkpoints"
+    run = RunFolder(cfg.out, "bc", METRICS, "bc")
+    out, ckpts = run.out, run.ckpts
     torch.manual_seed(cfg.seed)
     depth = cfg.policy.rgbd
     train_args = dict(batch_size=cfg.batch_size, seed=cfg.seed, num_workers=cfg.num_workers, depth=depth,
@@ -87,11 +86,9 @@ def train(cfg: BCConfig) -> dict:
     optimizer = torch.optim.AdamW(policy.param_groups(cfg.lr, cfg.weight_decay))
     config = {**cfg.to_json(), "spec": spec}
     total = cfg.epochs * len(loader)
-    refuse_other_run(out, "bc")
+    run.guard(cfg.resume)
     start, step, best = 0, 0, None
     if cfg.resume:
-        if not (ckpts / "last").exists():
-            raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
         saved = saved_config(ckpts / "last")
         saved.setdefault("random_shift", 0)  # a run from before the option trained on unshifted images
         changed = resume_mismatch(saved, config, RESUMABLE, paths=("demos",))
@@ -104,8 +101,6 @@ def train(cfg: BCConfig) -> dict:
                                  "restore the demos the run began on)")
         state = load_checkpoint(ckpts / "last", policy, optimizer, needs=("epoch", "step"))
         start, step, best = state["epoch"] + 1, state["step"], state.get("best")
-    elif (ckpts / "last").exists():
-        raise ValueError(f"{out}: holds checkpoints; pass --resume to continue or choose another --out")
     if cfg.policy.frozen and cfg.shift and cfg.cache_features:
         log.warning("a frozen encoder with --random-shift %d: its features differ at every step, so it runs at every "
                     "step (no feature cache)", cfg.shift)
@@ -124,19 +119,9 @@ def train(cfg: BCConfig) -> dict:
                         depth=depth, shuffle=False, features=features.get("val"))
     except ValueError as e:
         log.warning("no val loss: %s", e)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
+    run.write_config(config)
     keep_dataset_metadata(Path(cfg.demos), out / "dataset")
-    from torch.utils.tensorboard import SummaryWriter
-
-    tb = SummaryWriter(str(out / "tb"))
-    kept = []
-    if cfg.resume and (out / "metrics.csv").exists():  # rows of epochs this resume redoes are dropped
-        kept = [r for r in csv.DictReader(open(out / "metrics.csv")) if int(r["epoch"]) < start]
-    metrics_file = open(out / "metrics.csv", "w", newline="")
-    writer = csv.DictWriter(metrics_file, METRICS)
-    writer.writeheader()
-    writer.writerows(kept)
+    kept = run.open_log((lambda r: int(r["epoch"]) < start) if cfg.resume else None)  # epochs it redoes: dropped
     # wall time of the run so far (set-up and feature caching, training, evaluation), summed over its resumes
     clock = t0 - (float(kept[-1]["seconds"]) if kept and kept[-1].get("seconds") else 0.0)
     autocast = bf16_autocast(device, cfg.bf16)
@@ -188,15 +173,10 @@ def train(cfg: BCConfig) -> dict:
             # the state saved with this epoch must know the best (a resume continues from it)
             write_json_atomic(ckpts / name / "state.json", {"epoch": epoch, "step": step, "best": best})
         row["seconds"] = time.perf_counter() - clock
-        writer.writerow({k: row.get(k, "") if row.get(k) is not None else "" for k in METRICS})
-        metrics_file.flush()
+        run.log(row, epoch, "epoch")
         link(ckpts, "last", name)
         prune_checkpoints(ckpts, linked=("last", "best"))  # only the checkpoints last and best point at
-        for k, v in row.items():
-            if k not in ("epoch",) and v is not None:
-                tb.add_scalar(f"bc/{k}", v, epoch)
         log.info("epoch %d: %s", epoch, row)
     bar.close()
-    metrics_file.close()
-    tb.close()
+    run.close()
     return {**row, "best": best}

@@ -8,8 +8,6 @@
 
 from __future__ import annotations
 
-import csv
-import json
 import logging
 import os
 import time
@@ -21,12 +19,13 @@ from tqdm import tqdm
 
 from dpr_data.loaders import FinishViews, ShardRoot, fingerprint, pair_loader, pretrain_loader
 
-from ..checkpoint import load_checkpoint, prune_checkpoints, refuse_other_run, save_checkpoint, saved_config
+from ..checkpoint import load_checkpoint, prune_checkpoints, save_checkpoint, saved_config
 from ..devices import bf16_autocast, resolve_device
 from ..errors import check_finite_loss, check_finite_weights
 from ..global_bn import convert_to_global_bn
 from ..optim.lars import LARS
 from ..optim.schedules import cosine_lr, momentum
+from ..runs import RunFolder
 from .config import PretrainConfig
 from .model import PretrainModel, batch_loss, make_model
 
@@ -60,12 +59,12 @@ def train(cfg: PretrainConfig) -> dict:
     rank, world = _init_distributed(device)
     if cfg.batch_size % world:
         raise ValueError(f"--batch-size {cfg.batch_size} is not divisible by {world} ranks")
-    out = Path(cfg.out)
-    ckpts = out / "checkpoints"
+    run = RunFolder(cfg.out, "pretrain", METRICS, "pretrain")
+    out, ckpts = run.out, run.ckpts
     torch.manual_seed(cfg.seed)
     model, ddp = distribute(make_model(cfg).to(device), world)
     optimizer = LARS([p for p in model.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay)
-    refuse_other_run(out, "pretrain")
+    run.guard(cfg.resume)
     cfg = replace(cfg, color=run_color(cfg, ckpts))  # saved with the run: a later resume is held to it by name
     color = cfg.color
     common = dict(batch_size=cfg.batch_size // world, resolution=cfg.low_resolution, seed=cfg.seed,
@@ -82,8 +81,6 @@ def train(cfg: PretrainConfig) -> dict:
     step = 0
     data = fingerprint(ShardRoot(cfg.data).manifest())
     if cfg.resume:
-        if not (ckpts / "last").exists():
-            raise ValueError(f"{ckpts / 'last'}: no checkpoint to resume from")
         saved = saved_config(ckpts / "last")
         changed = cfg.resume_mismatch(saved)
         if changed:
@@ -98,22 +95,9 @@ def train(cfg: PretrainConfig) -> dict:
             loader.load_state_dict(state["loader"])
         except ValueError as e:
             raise ValueError(f"{ckpts / 'last' / 'state.json'}: {e}") from None
-    elif (ckpts / "last").exists():
-        raise ValueError(f"{out}: holds checkpoints; pass --resume to continue or choose another --out")
     if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(cfg.to_json(), indent=1, sort_keys=True))
-        from torch.utils.tensorboard import SummaryWriter
-
-        tb = SummaryWriter(str(out / "tb"))
-        kept = []
-        if cfg.resume and (out / "metrics.csv").exists():  # rows of steps after the checkpoint are redone
-            with open(out / "metrics.csv", newline="") as f:
-                kept = [r for r in csv.DictReader(f) if int(r["step"]) <= step]
-        metrics_file = open(out / "metrics.csv", "w", newline="")
-        writer = csv.DictWriter(metrics_file, METRICS)
-        writer.writeheader()
-        writer.writerows({k: r.get(k, "") for k in METRICS} for r in kept)
+        run.write_config(cfg.to_json())
+        run.open_log((lambda r: int(r["step"]) <= step) if cfg.resume else None)  # steps after the checkpoint: redone
     last_stop = min(total, cfg.max_steps) if cfg.max_steps else total
     bar = tqdm(total=last_stop, initial=step, unit="step", desc=f"pretrain {cfg.method}",
                disable=not cfg.progress or rank != 0, dynamic_ncols=True)
@@ -140,14 +124,10 @@ def train(cfg: PretrainConfig) -> dict:
             t = now
             check_finite_loss(row["loss"], f"{out}: step {step}", ckpts / "last")  # before this step is saved
             if rank == 0:
-                writer.writerow({k: row.get(k, "") for k in METRICS})
-                for k, v in row.items():
-                    if k not in ("step",):
-                        tb.add_scalar(f"pretrain/{k}", v, step)
+                run.log(row, step, "step")
                 bar.update()
                 bar.set_postfix(loss=f"{row['loss']:.3f}", res=row["resolution"])
                 if step % cfg.checkpoint_every == 0 or step == last_stop:
-                    metrics_file.flush()
                     check_finite_weights(model, f"{out}: step {step}", ckpts / "last")
                     save_checkpoint(ckpts / f"{step:08d}", model, model.encoder, optimizer, cfg.to_json(),
                                     {"step": step, "loader": loader.state_dict(), "data": data})
@@ -155,9 +135,7 @@ def train(cfg: PretrainConfig) -> dict:
             if step == last_stop:
                 break
     bar.close()
-    if rank == 0:
-        metrics_file.close()
-        tb.close()
+    run.close()
     return row
 
 
