@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 DEMO    ?= demo_out
 
-.PHONY: setup test test-fast test-slow demo bench clean
+.PHONY: setup test test-fast test-slow demo bench docs clean
 
 setup: $(STAMP)
 
@@ -50,6 +50,11 @@ demo: $(STAMP)
 	  --num-frames 4 --resolution 128
 	$(BIN)/python pipelines/recipes/sample_cards.py --work $(DEMO)
 	@echo "demo: results in $(DEMO)/table.md, $(DEMO)/plots/, $(DEMO)/bc/*/*/videos/, $(DEMO)/gradcam/, data_cards/"
+
+# The docs site (mkdocs.yml): strict, so a broken link, anchor or snippet fails; `make test` builds it too
+# (tests/test_docs.py). `$(BIN)/mkdocs serve` serves it at http://127.0.0.1:8000 with live reload.
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
 bench: $(STAMP)
 	$(BIN)/python pipelines/benchmarks/bench_build_scannet.py
