@@ -211,14 +211,21 @@ def _jitter(img: np.ndarray, b: float, c: float, s: float, h: float) -> np.ndarr
     return cv2.cvtColor(cv2.LUT(cv2.cvtColor(img, cv2.COLOR_RGB2HSV_FULL), lut), cv2.COLOR_HSV2RGB_FULL)
 
 
-def _gaussian(img: np.ndarray, sigma: float, k: int) -> np.ndarray:
+def _gaussian(img: np.ndarray, sigma: float, k: int, sx: float = 1.0, sy: float = 1.0) -> np.ndarray:
     """torchvision's GaussianBlur(k, sigma) on uint8, reflect padding; taps beyond 4 sigma (weights under
-    exp(-8) of the centre, under 1e-4 of the mass together) are left out, which halves the work at sigma ~1."""
-    r = min(k // 2, math.ceil(4.0 * sigma))
-    x = np.arange(-r, r + 1, dtype=np.float64)
-    kern = np.exp(-(x ** 2) / (2.0 * sigma ** 2))
-    kern = (kern / kern.sum()).astype(np.float32)
-    return cv2.sepFilter2D(img, -1, kern, kern, borderType=cv2.BORDER_REFLECT_101)
+    exp(-8) of the centre, under 1e-4 of the mass together) are left out, which halves the work at sigma ~1.
+    sx, sy: `img` is a crop of sx (sy) pixels per view pixel across (down), to be resized to the view after: the
+    view's kernel (sigma and k in view pixels) in the crop's pixels."""
+
+    def taps(s: float) -> np.ndarray:
+        sig = sigma * s
+        r = max(0, min(math.ceil((k // 2) * s), math.ceil(4.0 * sig)))
+        x = np.arange(-r, r + 1, dtype=np.float64)
+        kern = np.exp(-(x ** 2) / (2.0 * sig ** 2))
+        return (kern / kern.sum()).astype(np.float32)
+
+    kx = taps(sx)
+    return cv2.sepFilter2D(img, -1, kx, kx if sy == sx else taps(sy), borderType=cv2.BORDER_REFLECT_101)
 
 
 _NORMALISED = ((_LEVELS[:, None] / 255.0 - MEAN) / STD).T.astype(np.float32).copy()  # (3, 256)
@@ -266,14 +273,23 @@ def photometric_u8(img: np.ndarray, p: np.ndarray, normalize: bool = True) -> np
     """One view's photometric half on the CPU: (R, R, 3) uint8 RGB and its parameters (photometric_params)
     -> (3, R, R) float32, ImageNet-normalised (uint8 with normalize=False). augment.photometric is the batched
     float32 twin."""
+    return _finish(photometric_colour(img, p, img.shape[0]), bool(p[8]), normalize)
+
+
+def photometric_colour(img: np.ndarray, p: np.ndarray, resolution: int, sx: float = 1.0, sy: float = 1.0) -> np.ndarray:
+    """photometric_u8's colour jitter, grayscale and blur (uint8 in, uint8 out; not solarize, which _finish
+    applies), on a view of `resolution` px or, with sx/sy (crop pixels per view pixel), on the crop it is resized
+    from after: the colour steps are per pixel and the blur is scaled to the crop (_gaussian), so a crop smaller
+    than its view is jittered and blurred at its own size (render_view; within 0.5 grey levels on average of
+    the view made the other way round: tests/dpr_data/loaders/test_pretrain.py)."""
     img = np.ascontiguousarray(img)
     if p[0]:
         img = (_jitter if p[9] else _twist)(img, *p[1:5])
     if p[5]:
         img = _gray3(img)
     if p[6]:
-        img = _gaussian(img, float(p[7]), blur_kernel_size(img.shape[0]))
-    return _finish(img, bool(p[8]), normalize)
+        img = _gaussian(img, float(p[7]), blur_kernel_size(resolution), sx, sy)
+    return img
 
 
 @dataclass(frozen=True)
@@ -354,30 +370,47 @@ class Pyramid:
             self.levels[have] = cv2.resize(img[:2 * hh, :2 * ww], (ww, hh), interpolation=cv2.INTER_AREA)
         return have, self.levels[have]
 
-    def view(self, box: tuple[int, int, int, int], flip: bool, resolution: int, k: int = 1) -> np.ndarray:
-        """The (resolution, resolution, 3) uint8 view of a crop (x0, y0, cw, ch) in full-size pixels, cut from the
-        1/k level (the box on multiples of k, as draw_view puts it) and resized bilinearly."""
+    def crop(self, box: tuple[int, int, int, int], k: int = 1) -> np.ndarray:
+        """The crop (x0, y0, cw, ch) in full-size pixels, cut from the 1/k level (the box on multiples of k, as
+        draw_view puts it): a view into the level, not a copy."""
         x0, y0, cw, ch = box
         k, img = self.level(k)
-        crop = img[y0 // k:(y0 + ch) // k, x0 // k:(x0 + cw) // k]
-        img8 = cv2.resize(crop, (resolution, resolution), interpolation=cv2.INTER_LINEAR)
-        return cv2.flip(img8, 1) if flip else img8
+        return img[y0 // k:(y0 + ch) // k, x0 // k:(x0 + cw) // k]
+
+    def view(self, box: tuple[int, int, int, int], flip: bool, resolution: int, k: int = 1) -> np.ndarray:
+        """The (resolution, resolution, 3) uint8 view of a crop (Pyramid.crop), resized bilinearly and flipped."""
+        return resize_view(self.crop(box, k), flip, resolution)
+
+
+def resize_view(crop: np.ndarray, flip: bool, resolution: int) -> np.ndarray:
+    img8 = cv2.resize(crop, (resolution, resolution), interpolation=cv2.INTER_LINEAR)
+    return cv2.flip(img8, 1) if flip else img8
 
 
 def render_view(colour: Pyramid, pooled: tuple[np.ndarray, np.ndarray] | None, d: ViewDraw, resolution: int,
                 on_device: bool = False, normalize: bool = True, stage=_untimed) -> dict[str, np.ndarray]:
     """A drawn view's pixels: crop, resize and flip from the colour pyramid, its pooled depth and validity
     ((F, F) each, from DepthPooler; None for colour only), and the photometric half (or, on_device, the uint8
-    view and its parameters as `aug`)."""
-    with stage("crop, resize, flip"):
-        img8 = colour.view(d.box, d.flip, resolution, d.reduce)
+    view and its parameters as `aug`). A crop of fewer pixels than its view (most at 224 px) is jittered and
+    blurred before it is resized up (photometric_colour): the same steps on fewer pixels."""
     out = {"coords": d.coords}
     if pooled is not None:
         out.update(depth=pooled[0][None], depth_valid=pooled[1][None])
+    with stage("crop, resize, flip"):
+        crop = colour.crop(d.box, d.reduce)
+    if on_device or crop.shape[0] * crop.shape[1] >= resolution * resolution:
+        with stage("crop, resize, flip"):
+            img8 = resize_view(crop, d.flip, resolution)
+        with stage("colour jitter, blur, normalise"):
+            if on_device:
+                return {"view": planes(img8), **out, "aug": d.params}
+            return {"view": photometric_u8(img8, d.params, normalize), **out}
     with stage("colour jitter, blur, normalise"):
-        if on_device:
-            return {"view": planes(img8), **out, "aug": d.params}
-        return {"view": photometric_u8(img8, d.params, normalize), **out}
+        crop = photometric_colour(crop, d.params, resolution, crop.shape[1] / resolution, crop.shape[0] / resolution)
+    with stage("crop, resize, flip"):
+        img8 = resize_view(crop, d.flip, resolution)
+    with stage("colour jitter, blur, normalise"):
+        return {"view": _finish(img8, bool(d.params[8]), normalize), **out}
 
 
 def augment_view(rgb: np.ndarray | Pyramid, depth: np.ndarray | DepthPooler | None, a: ViewAugment,

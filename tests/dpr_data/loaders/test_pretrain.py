@@ -487,6 +487,33 @@ def test_crops_that_shrink_2x_or_more_come_from_a_smaller_level_close_to_inter_a
                           Pyramid(img).view((200, 100, 240, 200), True, 56, 4))
 
 
+def test_a_crop_smaller_than_its_view_is_jittered_and_blurred_at_its_own_size_within_half_a_grey_level():
+    """render_view jitters, greys and blurs a crop of fewer pixels than its view before resizing it up (the blur's
+    sigma and size scaled to the crop, per axis): against the same view made the other way round (resize, then
+    photometric_u8) within 0.5 grey levels on average and 1.5 in any view, on a grainy textured frame, every step on;
+    a crop at least as large as its view is made as before, bit for bit."""
+    from dpr_data.loaders.pretrain import VIEW1, Pyramid, draw_view, photometric_u8, render_view, resize_view
+
+    img = _frame()
+    rng = np.random.default_rng(3)
+    always = ViewAugment(blur_p=1.0, solarize_p=0.5, jitter_p=1.0, gray_p=0.3)
+    errs, same = [], 0
+    for i in range(120):
+        d = draw_view(240, 320, always if i % 2 else VIEW1, 224, rng)
+        pyramid = Pyramid(img)
+        crop = pyramid.crop(d.box, d.reduce)
+        old = photometric_u8(resize_view(crop, d.flip, 224), d.params, normalize=False)
+        new = render_view(pyramid, None, d, 224, normalize=False)["view"]
+        assert new.shape == old.shape == (3, 224, 224) and new.dtype == np.uint8
+        if crop.shape[0] * crop.shape[1] < 224 * 224:
+            errs.append(np.abs(new.astype(int) - old).mean())
+        else:
+            assert np.array_equal(new, old)
+            same += 1
+    assert len(errs) > 60 and same > 5, (len(errs), same)
+    assert np.mean(errs) < 0.5 and max(errs) < 1.5, (np.mean(errs), max(errs))
+
+
 def test_the_loaders_normalised_batch_is_each_views_own_normalisation(shards):
     """normalize=True writes float32 in collate: the same values, bit for bit, as normalising each uint8 view."""
     from dpr_data.loaders.pretrain import MEAN, STD
