@@ -2,8 +2,9 @@
 
     dpr-train pretrain --data OUT --out RUN [--method dpr|moco|pixpro|...]   ResNet18 pretraining on ScanNet shards
     dpr-train bc --demos OUT/<task> --encoder RUN|FILE|scratch --out RUN    BC finetuning with online evaluation
-    dpr-train eval --policy RUN [--episodes 50 --workers 2]                 success rates in ManiSkill (bc or dapg runs)
-    dpr-train dapg --task T --demos OUT/<task> --out RUN [--algo dapg|rlpd]  a state expert for collect-demos
+    dpr-train eval --policy RUN [--episodes 50 --workers 2]                 success rates in ManiSkill (bc or rl runs)
+    dpr-train rl --task T --demos OUT/<task> --out RUN [--algo dapg|ppo|rlpd|sac]  a state expert for collect-demos
+    dpr-train dapg ...                                                       the same as dpr-train rl (its earlier name)
     dpr-train gradcam --encoder RUN|FILE --data OUT --out DIR                Grad-CAM overlays on ScanNet frames
 """
 
@@ -29,7 +30,8 @@ Command = Union[
     Annotated[BCConfig, subcommand("bc")],
     Annotated[EvalConfig, subcommand("eval")],
     Annotated[GradcamConfig, subcommand("gradcam")],
-    Annotated[RLConfig, subcommand("dapg")],
+    Annotated[RLConfig, subcommand("rl")],
+    Annotated[RLConfig, subcommand("dapg", description="The same as `dpr-train rl` (its earlier name).")],
 ]
 
 
@@ -101,9 +103,9 @@ def run(cmd) -> int:
 
 
 def is_rl_run(path: Path) -> bool:
-    """A dpr-train dapg run folder or one of its checkpoints (config.json says kind dpr-rl-expert)."""
+    """A dpr-train rl run folder or one of its checkpoints (config.json says kind dpr-rl-expert)."""
     try:
-        from .rl.train import KIND
+        from .rl.config import KIND
 
         return json.loads((Path(path) / "config.json").read_text()).get("kind") == KIND
     except (OSError, ValueError):

@@ -13,6 +13,7 @@ neither reuses another kind of run's folder.
 from __future__ import annotations
 
 import csv
+import math
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -69,11 +70,11 @@ class RunFolder:
 
     def log(self, row: dict, x: int, x_key: str) -> None:
         """One metrics.csv row (a column the row lacks, or None, is empty), flushed, and its numbers but `x_key`
-        as TensorBoard scalars at x."""
+        (and NaN: a metric this row has none of) as TensorBoard scalars at x."""
         self._writer.writerow({k: "" if row.get(k) is None else row[k] for k in self.columns})
         self._file.flush()
         for k, v in row.items():
-            if k != x_key and isinstance(v, (int, float)) and not isinstance(v, bool):
+            if k != x_key and isinstance(v, (int, float)) and not (isinstance(v, float) and math.isnan(v)):
                 self._tb.add_scalar(f"{self.tb_prefix}/{k}", v, x)
 
     def close(self) -> None:

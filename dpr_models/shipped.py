@@ -1,13 +1,12 @@
-"""The state experts shipped in a source checkout's experts/<task>/ (small `dpr-train dapg` run folders), as
+"""The state experts shipped in a source checkout's experts/<task>/ (small `dpr-train rl` run folders), as
 collect-demos arguments.
 
     from dpr_models.shipped import expert_for
-    expert_for("PickCube-v1")   # "rlpd:/repo/experts/PickCube-v1" (the prefix follows the algorithm that made it)
+    expert_for("PickCube-v1")   # "rl:/repo/experts/PickCube-v1" (the algorithm that made it: its config.json)
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 EXPERTS = Path(__file__).resolve().parents[1] / "experts"
@@ -15,9 +14,6 @@ EXPERTS = Path(__file__).resolve().parents[1] / "experts"
 
 def expert_for(task: str) -> str | None:
     """`--expert` for the shipped expert of `task`, or None when none is shipped."""
-    cfg = EXPERTS / task / "config.json"
-    if not cfg.is_file():
+    if not (EXPERTS / task / "config.json").is_file():
         return None
-    from dpr_models.rl.expert import family
-
-    return f"{family(json.loads(cfg.read_text())['algo'])}:{EXPERTS / task}"
+    return f"rl:{EXPERTS / task}"

@@ -1,4 +1,5 @@
-"""The options of `dpr-train dapg` (frozen dataclass; the CLI is generated from it)."""
+"""The options of `dpr-train rl` (`dpr-train dapg`: its earlier name) as a frozen dataclass the CLI is generated
+from, and what a `--resume` may change: runs made before an option existed resume with what they did (LEGACY)."""
 
 from __future__ import annotations
 
@@ -7,10 +8,14 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
 
+KIND = "dpr-rl-expert"  # config.json's kind: what eval, collect-demos and --resume recognise
 ALGOS = ("dapg", "ppo", "rlpd", "sac")
-ON_POLICY = ("dapg", "ppo")  # the same PPO code; ppo has the demo term off
+ON_POLICY = ("dapg", "ppo")  # PPO's learner; dapg adds the demo term
 # Options that may change on --resume (how long, how often, how visible); everything else must match.
 RESUMABLE = ("total_env_steps", "eval_every", "eval_episodes", "eval_workers", "progress", "resume", "keep_checkpoints")
+# Where and how a run ran, not what it computes: left out of the config.json a run writes (the run folder may move;
+# --progress and --resume say how this one command runs) and of a shipped expert's (pipelines/recipes/ship_expert.py)
+MACHINE = ("out", "progress", "resume")
 
 
 def resolve_activation(policy_activation: str, algo: str) -> str:
@@ -27,7 +32,7 @@ def resolve_policy_lr(policy_lr: float, lr: float) -> float:
 
 @dataclass(frozen=True)
 class RLConfig:
-    """Train a state-based expert with demo-augmented RL on ManiSkill (DAPG, or RLPD off-policy), from demos."""
+    """Train a state-based expert with demo-augmented RL on ManiSkill (DAPG, PPO, RLPD or SAC), from demos."""
 
     task: str
     """ManiSkill 3 task id (PickCube-v1, StackCube-v1, ...); the demos must be of this task."""
@@ -37,9 +42,9 @@ class RLConfig:
     out: Path
     """Run folder: config.json, metrics.csv, tb/, evals/, demos.safetensors, checkpoints/{last,best}."""
     algo: Literal["dapg", "ppo", "rlpd", "sac"] = "dapg"
-    """dapg: PPO with DAPG's decaying demo log-likelihood term (ManiSkill2-Learn's form); ppo: the same with
-    the demo term off (from scratch after the warm start); rlpd: SAC with demos mixed into every batch (RLPD)
-    plus the decaying demo term; sac: the same without demos in the batches."""
+    """dapg: PPO with DAPG's decaying demo log-likelihood term (ManiSkill2-Learn's form) after a BC warm start;
+    ppo: PPO alone, from scratch; rlpd: SAC with demos mixed into every batch (RLPD) plus the decaying demo term,
+    after a BC warm start; sac: SAC alone, from scratch."""
     control_mode: str = ""
     """The action space the expert acts in; must be the demos' ('' : the demos' control mode)."""
     max_episode_steps: int = 50
@@ -206,10 +211,6 @@ class RLConfig:
         return self.algo in ON_POLICY
 
     @property
-    def uses_demo_batches(self) -> bool:
-        return self.algo == "rlpd"
-
-    @property
     def envs(self) -> int:
         """Envs stepping together."""
         return self.num_envs if self.sim_backend == "physx_cuda" else self.workers
@@ -247,6 +248,54 @@ class RLConfig:
         return self.eval_every > 0 and (iteration == 0 or last or iteration % self.eval_every == 0)
 
     def to_json(self) -> dict:
+        """Every option, paths as places (what --resume compares)."""
         from dpr_data.loaders import location
 
         return {k: location(v) if isinstance(v, Path) else v for k, v in asdict(self).items()}
+
+    def run_json(self) -> dict:
+        """The options as the run's config.json records them: to_json without MACHINE."""
+        return {k: v for k, v in self.to_json().items() if k not in MACHINE}
+
+
+# What a run made before an option existed did, as that option's value: such a run resumes only with it.
+LEGACY = {"demo_resets": 0.0, "demo_reset_mode": "uniform", "demo_horizon_ratio": 0.0, "demo_horizon_min": 0,
+          "demo_reset_trajectories": 0, "demo_until": "success", "policy_activation": "auto", "value_warmup": 0, "policy_lr": 0.0}
+RESOLVED = ("policy_activation", "policy_lr")  # compared as they resolve (comparable)
+REPLAY_OPTIONS = ("task", "demos", "control_mode", "demo_until")  # what shapes RUN/demos.safetensors
+DEMO_RESET_OPTIONS = ("demo_reset_mode", "demo_horizon_ratio", "demo_horizon_min", "reverse_step", "reverse_threshold",
+                      "reverse_window", "demo_reset_trajectories")
+
+
+def comparable(cfg: dict) -> dict:
+    """`cfg` as --resume compares it: LEGACY filled in, the defaults that stand for another option's value
+    resolved (`auto` and an explicit `tanh` are the same PPO network, a --policy-lr of 0 and one equal to --lr
+    the same optimiser), the options that change nothing left out."""
+    cfg = {**LEGACY, **cfg}
+    if "algo" in cfg:
+        cfg["policy_activation"] = resolve_activation(cfg["policy_activation"], cfg["algo"])
+    if "lr" in cfg:
+        cfg["policy_lr"] = resolve_policy_lr(cfg["policy_lr"], cfg["lr"])
+    if not cfg["demo_resets"]:  # without demo resets their other options change nothing
+        cfg = {k: v for k, v in cfg.items() if k not in DEMO_RESET_OPTIONS}
+    elif not cfg["demo_horizon_ratio"]:  # nor the shortest time limit without time limits
+        cfg.pop("demo_horizon_min")
+    return cfg
+
+
+def check_resume(saved: dict, now: dict, where: Path, only: tuple[str, ...] | None = None) -> None:
+    """ValueError naming the options of `now` (a config's to_json) that differ from the run's `saved` config.json
+    where they must match on --resume (the run folder itself may have moved: `out` is not compared); `only`: just
+    these."""
+    from ..checkpoint import resume_mismatch
+
+    raw = {k: ({**LEGACY, **saved}.get(k), {**LEGACY, **now}.get(k)) for k in RESOLVED}
+    saved, now = comparable(saved), comparable(now)
+    if only is not None:
+        saved = {k: v for k, v in saved.items() if k in only}
+    # an option given alike that resolves apart follows another (--algo, --lr), which is named itself
+    resumable = (*RESUMABLE, *(k for k, (a, b) in raw.items() if a == b))
+    changed = resume_mismatch(saved, now, resumable, paths=("demos",))
+    if changed:
+        raise ValueError(f"{where}: --resume with changed options ({'; '.join(changed)}); rerun with the run's options "
+                         "or choose another --out")

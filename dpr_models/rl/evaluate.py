@@ -16,6 +16,7 @@ from tqdm import tqdm
 
 from dpr_data.loaders import OnlineObservations
 
+from .envs import make_envs
 from .networks import GaussianPolicy
 
 
@@ -66,3 +67,26 @@ def run_eval(policy: GaussianPolicy, envs, seeds: list[int], device: torch.devic
             "mean_return": rate("return"), "episodes": len(episodes), "max_episode_steps": horizon,
             "seeds": [int(s) for s in seeds], "seconds": seconds,
             "env_steps_per_s": sum(e["steps"] for e in episodes) / max(seconds, 1e-9), "per_episode": episodes}
+
+
+class Evaluator:
+    """The evaluations during a run: its held-out seeds, played in env processes (or a GPU batch) made at the first
+    evaluation and kept for the others."""
+
+    def __init__(self, cfg, control_mode: str, seeds: list[int], device: torch.device):
+        self.cfg, self.control_mode, self.seeds, self.device = cfg, control_mode, seeds, device
+        self.envs = None
+
+    def __call__(self, policy: GaussianPolicy, iteration: int) -> dict:
+        cfg = self.cfg
+        if self.envs is None:
+            n = cfg.eval_workers if cfg.sim_backend == "physx_cpu" else cfg.eval_episodes
+            self.envs = make_envs(cfg.task, self.control_mode, cfg.max_episode_steps, n, cfg.sim_backend, self.device)
+        res = run_eval(policy, self.envs, self.seeds, self.device, cfg.max_episode_steps, cfg.progress)
+        res.update(task=cfg.task, iteration=iteration, algo=cfg.algo)
+        return res
+
+    def close(self) -> None:
+        if self.envs is not None:
+            self.envs.close()
+            self.envs = None

@@ -1,8 +1,10 @@
-"""A `dpr-train dapg` run as a collect-demos expert (entry points `dapg` and `rlpd`, see
-dpr_data/maniskill/experts/policy.py for the interface) and its evaluation (`dpr-train eval --policy RUN`).
+"""A `dpr-train rl` run as a collect-demos expert (`--expert rl:RUN`; entry points `rl`, and `dapg` and `rlpd`, the
+earlier prefixes, which load any rl run too: see dpr_data/maniskill/experts/policy.py for the interface) and its
+evaluation (`dpr-train eval --policy RUN`).
 
 The expert reads the simulator's state, whatever the recording env renders: image_size, shader and cameras
-are None / empty (it constrains none of them) and it acts in the control mode it was trained in.
+are None / empty (it constrains none of them) and it acts in the control mode it was trained in. Which algorithm
+made it comes from its config.json.
 """
 
 from __future__ import annotations
@@ -18,16 +20,10 @@ from safetensors.torch import load_file
 from dpr_data.loaders import DataError
 
 from ..checkpoint import resolve_run_checkpoint, run_folder
+from .config import ALGOS
 from .envs import make_envs, state_obs
 from .evaluate import eval_seeds, run_eval
 from .networks import GaussianPolicy
-
-FAMILIES = {"dapg": ("dapg", "ppo"), "rlpd": ("rlpd", "sac")}  # the prefix a run loads under, by its --algo
-
-
-def family(algo: str) -> str:
-    """The collect-demos prefix (dpr.experts loader) of a run made with --algo `algo`."""
-    return next(f for f, algos in FAMILIES.items() if algo in algos)
 
 
 def resolve(path: Path, which: str = "best") -> Path:
@@ -65,12 +61,12 @@ class StateExpert:
     cameras: list[str] = []
     depth = False
 
-    def __init__(self, path: str | Path, prefix: str):
+    def __init__(self, path: str | Path):
         self.checkpoint = resolve(Path(path))
         self.policy, cfg = load_state_policy(self.checkpoint)
-        if cfg.get("algo") not in FAMILIES[prefix]:
-            other = family(cfg["algo"]) if any(cfg.get("algo") in a for a in FAMILIES.values()) else None
-            raise ValueError(f"{self.checkpoint}: an {cfg.get('algo')} run" + (f"; load it as {other}:PATH" if other else ""))
+        if cfg.get("algo") not in ALGOS:
+            raise ValueError(f"{self.checkpoint / 'config.json'}: algo {cfg.get('algo')!r} is not one of "
+                             f"{', '.join(ALGOS)} (not a dpr-train rl run?)")
         self.task, self.control_mode, self.algo = cfg["task"], cfg["control_mode"], cfg["algo"]
         self.obs_dim, self.action_dim = int(cfg["obs_dim"]), int(cfg["act_dim"])
         self.success_rate = evaluated_success(self.checkpoint)
@@ -83,21 +79,21 @@ class StateExpert:
             return self.policy.act(torch.from_numpy(s).float()).numpy()[0]
 
 
-def load_dapg(path: str) -> StateExpert:
-    return StateExpert(path, "dapg")
+def load_rl(path: str) -> StateExpert:
+    """The `dpr.experts` loader of `rl:RUN`, and of `dapg:RUN` and `rlpd:RUN` (its earlier names): any rl run."""
+    return StateExpert(path)
 
 
-def load_rlpd(path: str) -> StateExpert:
-    return StateExpert(path, "rlpd")
+load_dapg = load_rlpd = load_rl  # the entry points' earlier names
 
 
 def evaluate_run(cmd) -> tuple[dict, Path]:
-    """`dpr-train eval --policy RUN` on a dapg run: state envs, seeds disjoint from the demos'."""
+    """`dpr-train eval --policy RUN` on an rl run: state envs, seeds disjoint from the demos'."""
     from ..devices import resolve_device, torch_threads
 
     opts = cmd.evaluation
     if opts.end_at_success or opts.seeds != "held-out":
-        raise ValueError(f"{cmd.policy}: a dapg run evaluates on held-out seeds over the whole horizon; "
+        raise ValueError(f"{cmd.policy}: an rl run evaluates on held-out seeds over the whole horizon; "
                          "--end-at-success and --seeds train are for bc policies")
     ckpt = resolve(Path(cmd.policy), cmd.checkpoint)
     policy, cfg = load_state_policy(ckpt)

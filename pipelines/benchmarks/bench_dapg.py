@@ -6,7 +6,7 @@ and budget; success rate on held-out seeds against env steps and wall time.
                                    [--eval-episodes 100] [--rl-args "--init-log-std -0.5"] [--report-only]
 
 Demos: --demos, else --trajectories motion-planned demos collected into WORK/demos (split 8/1/1: 80 train).
-Each algorithm is one `dpr-train dapg --algo A` run in WORK/<algo> (rerunning resumes each to the budget, so
+Each algorithm is one `dpr-train rl --algo A` run in WORK/<algo> (rerunning resumes each to the budget, so
 the benchmark can be stopped and continued); BC only is the dapg run's iteration 0 (its warm start, evaluated before
 any RL). Prints one row per algorithm and writes WORK/curves.png (success rate against env steps and hours).
 """
@@ -36,7 +36,7 @@ def main() -> None:
     ap.add_argument("--max-episode-steps", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=Path("bench_out/dapg"))
-    ap.add_argument("--rl-args", default="", help='extra dpr-train dapg flags for every run, e.g. "--init-log-std -0.5"')
+    ap.add_argument("--rl-args", default="", help='extra dpr-train rl flags for every run, e.g. "--init-log-std -0.5"')
     ap.add_argument("--report-only", action="store_true", help="print and plot the runs as they are")
     a = ap.parse_args()
     a.work.mkdir(parents=True, exist_ok=True)
@@ -51,7 +51,7 @@ def main() -> None:
     if not a.report_only:
         for algo, run in runs.items():
             on_policy = algo in ("dapg", "ppo")
-            cmd = [sys.executable, "-m", "dpr_models.cli", "dapg", "--task", a.task, "--demos", str(demos), "--out",
+            cmd = [sys.executable, "-m", "dpr_models.cli", "rl", "--task", a.task, "--demos", str(demos), "--out",
                    str(run), "--algo", algo, "--total-env-steps", str(a.budget), "--max-episode-steps",
                    str(a.max_episode_steps), "--eval-episodes", str(a.eval_episodes), "--seed", str(a.seed),
                    "--workers", str(a.workers if on_policy else 1),

@@ -5,7 +5,7 @@ fails at the task's end (StackCube: never letting cube A go) from one that fails
     python pipelines/diagnostics/demo_start_probe.py RUN [--checkpoint 000000|best|last] [--offsets 1,3,6,10,30]
                                              [--demos 10] [--steps 60] [--replay] [--out F.json] [--markdown]
 
-RUN is a `dpr-train dapg` run folder (its demos.safetensors, replayed with --demo-resets' states). The demos are
+RUN is a `dpr-train rl` run folder (its demos.safetensors, replayed with --demo-resets' states). The demos are
 its first --demos train demos; an episode succeeds if the task reports success within --steps steps.
 --replay acts with the demo's own recorded actions instead, a control: every start then succeeds after its K
 steps (or a step or two early: a state set mid-episode is not bit-exact, contacts settle anew).

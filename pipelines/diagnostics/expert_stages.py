@@ -5,7 +5,7 @@ was ever true, next to the success rate. A progress signal for a run still at 0%
     python pipelines/diagnostics/expert_stages.py RUN [--checkpoint best|last] [--episodes 20] [--eval-seed 0] [--demos D]
                                           [--seeds heldout|train] [--out F.json]
 
-RUN is a `dpr-train dapg` run folder or a shipped expert (experts/<task>); episodes start from the demos'
+RUN is a `dpr-train rl` run folder or a shipped expert (experts/<task>); episodes start from the demos'
 held-out seeds (as `dpr-train eval`), in one state env, with the mean action, until success or the horizon.
 `--seeds train`: from the first train demos' own seeds instead, the starts the policy was fitted on (a policy
 that fails there too fails by its closed loop drifting from the demos' states, not by new scenes).
@@ -42,6 +42,7 @@ def stages(run: Path, which: str, episodes: int, eval_seed: int, demos: Path | N
 
     from dpr_data.loaders import OnlineObservations, check_action_size
     from dpr_models.checkpoint import run_folder
+    from dpr_models.devices import torch_threads
     from dpr_models.rl.envs import make_state_env
     from dpr_models.rl.evaluate import eval_seeds
     from dpr_models.rl.expert import load_state_policy, resolve
@@ -49,7 +50,8 @@ def stages(run: Path, which: str, episodes: int, eval_seed: int, demos: Path | N
     ckpt = resolve(run, which)
     policy, cfg = load_state_policy(ckpt)
     run_dir = run_folder(ckpt)
-    dataset = demos or (run_dir / "dataset" if (run_dir / "dataset").is_dir() else Path(cfg.get("demos", run_dir)))
+    # else the run's --demos (a shipped expert's `dataset`: relative to its folder)
+    dataset = demos or (run_dir / "dataset" if (run_dir / "dataset").is_dir() else run_dir / cfg.get("demos", "."))
     if split == "train":
         seeds = OnlineObservations(dataset, normalize=False).split_seeds("train")[:episodes]
         if not seeds:
@@ -58,30 +60,28 @@ def stages(run: Path, which: str, episodes: int, eval_seed: int, demos: Path | N
         seeds = eval_seeds(dataset, episodes, eval_seed)
     horizon = int(cfg["max_episode_steps"])
     env = make_state_env(cfg["task"], cfg["control_mode"], horizon, cfg.get("robot"))
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as the trainer's evaluations
     names: set[str] = set()  # the env's flags, true or not
     counts: Counter[str] = Counter()  # episodes in which each was ever true
-    try:
-        check_action_size(env, int(cfg["act_dim"]), str(ckpt))
-        for seed in seeds:
-            obs, info = env.reset(seed=seed, options={"reconfigure": True})
-            if obs.shape[-1] != int(cfg["obs_dim"]):
-                raise ValueError(f"{ckpt}: trained on {cfg['obs_dim']}-D states, {cfg['task']} gives {obs.shape[-1]}-D")
-            seen: set[str] = set()
-            for _ in range(horizon):
-                with torch.no_grad():
-                    a = policy.act(torch.as_tensor(obs).float().reshape(1, -1)).numpy()[0]
-                obs, _, term, trunc, info = env.step(a)
-                flags = {k: _flag(v) for k, v in info.items()}
-                names |= {k for k, v in flags.items() if v is not None}
-                seen |= {k for k, v in flags.items() if v}
-                if bool(torch.as_tensor(term).any() or torch.as_tensor(trunc).any()):
-                    break
-            counts.update(seen)
-    finally:
-        torch.set_num_threads(threads)
-        env.close()
+    with torch_threads(1):  # as the trainer's evaluations
+        try:
+            check_action_size(env, int(cfg["act_dim"]), str(ckpt))
+            for seed in seeds:
+                obs, info = env.reset(seed=seed, options={"reconfigure": True})
+                if obs.shape[-1] != int(cfg["obs_dim"]):
+                    raise ValueError(f"{ckpt}: trained on {cfg['obs_dim']}-D states, {cfg['task']} gives {obs.shape[-1]}-D")
+                seen: set[str] = set()
+                for _ in range(horizon):
+                    with torch.no_grad():
+                        a = policy.act(torch.as_tensor(obs).float().reshape(1, -1)).numpy()[0]
+                    obs, _, term, trunc, info = env.step(a)
+                    flags = {k: _flag(v) for k, v in info.items()}
+                    names |= {k for k, v in flags.items() if v is not None}
+                    seen |= {k for k, v in flags.items() if v}
+                    if bool(torch.as_tensor(term).any() or torch.as_tensor(trunc).any()):
+                        break
+                counts.update(seen)
+        finally:
+            env.close()
     return {"task": cfg["task"], "checkpoint": str(ckpt), "iteration": cfg.get("iteration"), "episodes": len(seeds),
             "seeds_from": split, "eval_seed": eval_seed, "max_episode_steps": horizon, "seeds": seeds,
             "ever_true": {k: counts[k] / len(seeds) for k in sorted(names)}}
@@ -107,7 +107,7 @@ def main() -> int:
     try:
         res = stages(a.run, a.checkpoint, a.episodes, a.eval_seed, a.demos, a.seeds)
     except KeyError as e:
-        print(f"expert_stages: error: {a.run}: its config.json has no {e} (not a dapg run?)", file=sys.stderr)
+        print(f"expert_stages: error: {a.run}: its config.json has no {e} (not a dpr-train rl run?)", file=sys.stderr)
         return 1
     except (DprDataError, ValueError, OSError) as e:
         print(f"expert_stages: error: {str(e).splitlines()[0]}", file=sys.stderr)

@@ -2,10 +2,11 @@
 
     python pipelines/recipes/ship_expert.py RUN [--dest experts]
 
-A `dpr-train dapg` run -> experts/<task>/: config.json, metrics.csv, eval.json (the best held-out evaluation),
+A `dpr-train rl` run -> experts/<task>/: config.json, metrics.csv, eval.json (the best held-out evaluation),
 dataset/ (the demos' manifest, stats and index: held-out seeds), checkpoints/best/{policy.safetensors, config.json,
 state.json} as a plain folder. Left out: the value/critic weights, optimizer and RNG states, replay chunks,
-TensorBoard events and the other checkpoints (a shipped expert acts; it is not resumed).
+TensorBoard events and the other checkpoints (a shipped expert acts; it is not resumed). Its configs name the demos
+as `dataset` and leave out where and how the run ran (dpr_models.rl.config.MACHINE: out, progress, resume).
 
 A `dpr-train bc` run -> experts/<task>-bc/: the same files, evals/ (every online evaluation), and
 checkpoints/best/model.safetensors in half precision (float16: half the bytes; `dpr-train eval` and
@@ -14,6 +15,8 @@ weights). The configs name the demos as `dataset` (the copy beside them), a pret
 alone (its weights are in the checkpoint), and leave out where and how the run ran (dpr_models.bc.config.MACHINE:
 out, progress, resume, device, the feature cache's folder); the evaluations name their checkpoint relative to the
 folder.
+
+Reshipping replaces the folder but keeps its hand-written files (KEPT: recipe.sh, the commands that made it).
 """
 
 from __future__ import annotations
@@ -22,6 +25,14 @@ import argparse
 import json
 import shutil
 from pathlib import Path
+
+KEPT = ("recipe.sh",)  # written by hand beside a shipped expert, not by the run: a reship keeps them
+
+
+def _rl_config(cfg: dict) -> dict:
+    from dpr_models.rl.config import MACHINE
+
+    return {**{k: v for k, v in cfg.items() if k not in MACHINE}, "demos": "dataset"}
 
 
 def _bc_config(cfg: dict) -> dict:
@@ -55,7 +66,7 @@ def ship(run: Path, dest: Path) -> Path:
     bc = "spec" in cfg and "policy" in cfg
     weights = "model.safetensors" if bc else "policy.safetensors"
     if not (bc or cfg.get("kind") == "dpr-rl-expert") or not (best / weights).is_file():
-        raise SystemExit(f"{run}: not a dpr-train dapg or bc run with a best checkpoint")
+        raise SystemExit(f"{run}: not a dpr-train rl or bc run with a best checkpoint")
     if bc and not (run / "dataset" / "manifest.json").is_file():
         raise SystemExit(f"{run}: no dataset/manifest.json (the demos' metadata a bc run keeps)")
     name = f"{json.loads((run / 'dataset' / 'manifest.json').read_text())['task']}-bc" if bc else cfg.get("task")
@@ -74,10 +85,14 @@ def ship(run: Path, dest: Path) -> Path:
     if bc:
         _half(best / weights, tmp / "checkpoints" / "best" / weights)
         shutil.copytree(run / "evals", tmp / "evals")
-        for f in (tmp / "config.json", tmp / "checkpoints" / "best" / "config.json"):
-            f.write_text(json.dumps(_bc_config(json.loads(f.read_text())), indent=1, sort_keys=True))
         for f in (tmp / "eval.json", *(tmp / "evals").glob("*.json")):
             _relative_eval(f)
+    for f in (tmp / "config.json", tmp / "checkpoints" / "best" / "config.json"):
+        shipped = _bc_config if bc else _rl_config
+        f.write_text(json.dumps(shipped(json.loads(f.read_text())), indent=1, sort_keys=True))
+    for f in KEPT:
+        if (out / f).is_file():
+            shutil.copy2(out / f, tmp / f)
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)
     return out

@@ -1,8 +1,9 @@
 """A saved policy as an expert (`collect-demos --expert NAME:PATH`), through a small plugin interface.
 
 dpr_data never imports model code. A package that can act as an expert registers a loader under the entry
-point group `dpr.experts` (dpr itself, in pyproject.toml: `policy` for BC runs, `dapg` and `rlpd` for the
-state experts of `dpr-train dapg`); `--expert NAME:PATH` calls loader NAME with PATH, which returns an object with
+point group `dpr.experts` (dpr itself, in pyproject.toml: `policy` for BC runs; `rl` for any run of `dpr-train
+rl`, its algorithm read from the run's config, and `dapg` and `rlpd`, the earlier names, loading any such run
+too); `--expert NAME:PATH` calls loader NAME with PATH, which returns an object with
 
     task: str                the task it was trained on
     control_mode: str        the action space it acts in (the recording env is made in it)

@@ -1,5 +1,6 @@
-"""A dapg run as a collect-demos expert (`--expert dapg:RUN`): the state it reads from a rendering env, the
-settings it constrains, the loaders that refuse other runs, and collection with it in the real simulator."""
+"""An rl run as a collect-demos expert (`--expert rl:RUN`, or dapg: / rlpd:, the earlier prefixes): the state it
+reads from a rendering env, the settings it constrains, the loaders that refuse what is no rl run, and collection
+with it in the real simulator."""
 
 from __future__ import annotations
 
@@ -17,8 +18,8 @@ from dpr_models.rl.expert import StateExpert
 from tests.conftest import REPO
 
 
-def test_entry_points_load_the_run_under_its_own_family(dapg_run):
-    expert = load_expert(dapg_run, "dapg")
+def test_every_rl_prefix_loads_the_run_with_the_algorithm_its_config_names(dapg_run, tmp_path):
+    expert = load_expert(dapg_run, "rl")
     assert isinstance(expert, StateExpert) and expert.algo == "dapg"
     assert (expert.task, expert.control_mode, expert.image_size, expert.cameras) == \
         ("PickCube-v1", "pd_ee_delta_pose", None, [])
@@ -28,8 +29,14 @@ def test_entry_points_load_the_run_under_its_own_family(dapg_run):
         check_compatible(expert, "StackCube-v1", "pd_ee_delta_pose", 128, False, "minimal", "x")
     with pytest.raises(ConfigError, match="--control-mode pd_ee_delta_pose"):
         check_compatible(expert, "PickCube-v1", "pd_joint_pos", 128, False, "minimal", "x")
-    with pytest.raises(ConfigError, match="load it as dapg:PATH"):
-        load_expert(dapg_run, "rlpd")
+    for prefix in ("dapg", "rlpd"):  # the earlier prefixes, whichever algorithm made the run
+        old = load_expert(dapg_run, prefix)
+        assert (old.checkpoint, old.algo, old.task, old.obs_dim) == (expert.checkpoint, "dapg", "PickCube-v1", 42)
+    sac = tmp_path / "sac"
+    shutil.copytree(dapg_run, sac, symlinks=True)
+    cfg = (sac / "checkpoints" / "best").resolve() / "config.json"
+    cfg.write_text(json.dumps({**json.loads(cfg.read_text()), "algo": "sac"}))
+    assert load_expert(sac, "dapg").algo == "sac"  # no refusal of a "wrong" prefix: the config says what it is
 
 
 def test_a_weak_expert_gets_the_attempts_its_measured_success_rate_needs(dapg_run, tmp_path):
@@ -88,12 +95,17 @@ def test_collection_with_a_dapg_expert_records_attempts_and_bad_runs_are_one_lin
     broken = tmp_path / "broken"
     shutil.copytree(dapg_run, broken, symlinks=True)
     (broken / "checkpoints" / "best").resolve().joinpath("config.json").unlink()
+    foreign = tmp_path / "foreign"
+    shutil.copytree(dapg_run, foreign, symlinks=True)
+    cfg = (foreign / "checkpoints" / "best").resolve() / "config.json"
+    cfg.write_text(json.dumps({**json.loads(cfg.read_text()), "algo": "ddpg"}))
     for expert, msg in ((f"dapg:{broken}", "not a dapg checkpoint"), (f"dapg:{tmp_path / 'none'}", "no dapg checkpoint"),
-                        (f"rlpd:{dapg_run}", "load it as dapg:PATH")):
+                        (f"rl:{tmp_path / 'none'}", "no dapg checkpoint"),
+                        (f"rl:{foreign}", f"{cfg}: algo 'ddpg' is not one of dapg, ppo, rlpd, sac")):
         assert dpr_data(["collect-demos", "--task", "PickCube-v1", "--out", str(tmp_path / "o2"), "--expert", expert,
                          "--no-progress"]) != 0
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0], err
     assert dpr_data(["collect-demos", "--task", "PickCube-v1", "--out", str(tmp_path / "o3"), "--expert", "ddpg:x"]) != 0
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "choose motion-planning or NAME:PATH with NAME one of dapg, policy, rlpd" in err[0], err
+    assert len(err) == 1 and "choose motion-planning or NAME:PATH with NAME one of dapg, policy, rl, rlpd" in err[0], err

@@ -12,9 +12,11 @@ from torch import nn
 
 from dpr_models.rl import ppo
 from dpr_models.rl.config import RLConfig
+from dpr_models.rl.dapg import DAPG
 from dpr_models.rl.demos import DemoTransitions
 from dpr_models.rl.expert import load_state_policy
-from dpr_models.rl.networks import GaussianPolicy, ValueNet
+from dpr_models.rl.networks import GaussianPolicy
+from dpr_models.rl.rlpd import RLPD
 
 
 def _acts(policy: GaussianPolicy) -> set[type]:
@@ -64,16 +66,15 @@ def _ppo_batch(policy: GaussianPolicy, value, T: int = 40, N: int = 2, D: int = 
 def test_a_value_warmup_update_moves_the_value_alone(frozen):
     torch.manual_seed(0)
     cfg = RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), minibatch_size=20, update_epochs=2,
-                   target_kl=0.0, value_warmup=1)
-    policy, value = GaussianPolicy(10, 3, 16, squash=False), ValueNet(10, 16)
-    opt = torch.optim.Adam([*policy.parameters(), *value.parameters()], lr=1e-2)
-    before_p = {k: v.clone() for k, v in policy.state_dict().items()}
-    before_v = {k: v.clone() for k, v in value.state_dict().items()}
+                   target_kl=0.0, value_warmup=1, hidden=16, lr=1e-2)
     demos = DemoTransitions(obs=torch.randn(30, 10), actions=torch.rand(30, 3) * 2 - 1, rewards=torch.zeros(30),
                             next_obs=torch.randn(30, 10), terminated=torch.zeros(30, dtype=torch.bool), trajectories=1,
                             replayed=1)
-    stats = ppo.update(policy, value, opt, _ppo_batch(policy, value), cfg, demo_weight=0.1, demos=demos,
-                       policy_frozen=frozen)
+    learner = DAPG(cfg, 10, 3, torch.device("cpu"), demos)
+    policy, value = learner.policy, learner.value
+    before_p = {k: v.clone() for k, v in policy.state_dict().items()}
+    before_v = {k: v.clone() for k, v in value.state_dict().items()}
+    stats = learner.update(_ppo_batch(policy, value), demo_weight=0.1, policy_frozen=frozen)
     moved_p = any(not torch.equal(before_p[k], v) for k, v in policy.state_dict().items())
     moved_v = any(not torch.equal(before_v[k], v) for k, v in value.state_dict().items())
     assert moved_v and moved_p == (not frozen)
@@ -88,26 +89,24 @@ def test_value_warmup_is_for_ppo():
 
 
 def test_policy_lr_is_the_policys_alone_and_moves_it_less():
-    from dpr_models.rl.train import Learner
-
     shifts = {}
     obs = torch.randn(200, 10, generator=torch.Generator().manual_seed(2))
     for plr in (0.0, 3e-5):
         torch.manual_seed(0)
         cfg = RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), minibatch_size=20, update_epochs=2,
                        target_kl=0.0, policy_lr=plr)
-        learner = Learner(cfg, 10, 3, torch.device("cpu"))
+        learner = DAPG(cfg, 10, 3, torch.device("cpu"))
         policy_group, value_group = learner.opt.param_groups
         assert policy_group["params"] == list(learner.policy.parameters()) and policy_group["lr"] == (plr or cfg.lr)
         assert value_group["params"] == list(learner.value.parameters()) and value_group["lr"] == cfg.lr
         with torch.no_grad():
             before = learner.policy.dist(obs).mean
-        ppo.update(learner.policy, learner.value, learner.opt, _ppo_batch(learner.policy, learner.value), cfg, 0.0)
+        learner.update(_ppo_batch(learner.policy, learner.value), 0.0)
         with torch.no_grad():
             shifts[plr] = float((learner.policy.dist(obs).mean - before).abs().mean())
     assert 0 < shifts[3e-5] < shifts[0.0] / 3
-    sac = Learner(RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), algo="rlpd", policy_lr=1e-5), 10, 3,
-                  torch.device("cpu")).sac
+    sac = RLPD(RLConfig(task="PickCube-v1", demos=Path("d"), out=Path("o"), algo="rlpd", policy_lr=1e-5), 10, 3,
+               torch.device("cpu"))
     assert sac.actor_opt.param_groups[0]["lr"] == 1e-5 and sac.q_opt.param_groups[0]["lr"] == 3e-4
 
 
@@ -116,7 +115,7 @@ def test_the_warm_start_fits_a_grippers_commands_without_drifting_past_them(squa
     """Demo actions at the bounds (a gripper's +-1): PPO's unsquashed mean is fitted itself, not through the clip to
     [-1, 1], which has no gradient past the bounds (a mean fitted through it drifted to +-13 here, +-40 in
     StackCube's warm start: the exploration noise then never let go)."""
-    from dpr_models.rl.train import bc_warm_start
+    from dpr_models.rl.learner import bc_warm_start
 
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(1)

@@ -1,12 +1,11 @@
-"""dpr-train dapg on the real simulator: demo replay, the BC warm start, DAPG / RLPD iterations on 2 CPU env
-processes, resume after a kill, evaluation of the run, and the bad input it refuses."""
+"""dpr-train rl (and dapg, its earlier name) on the real simulator: demo replay, the BC warm start, DAPG / RLPD
+iterations on 2 CPU env processes, resume after a kill, evaluation of the run, and the bad input it refuses."""
 
 from __future__ import annotations
 
 import json
 import os
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,6 +109,7 @@ def test_warm_start_then_iterations_with_a_decaying_demo_term(dapg_run):
     assert all(x["success_rate"] != "" for x in r)
     cfg = json.loads((dapg_run / "config.json").read_text())
     assert (cfg["algo"], cfg["control_mode"], cfg["obs_dim"], cfg["act_dim"]) == ("dapg", "pd_ee_delta_pose", 42, 7)
+    assert not {"out", "progress", "resume"} & set(cfg)  # where and how it ran: not what it computes
     # a gradient step changed the policy, and the normaliser moved with the rollouts
     ck = dapg_run / "checkpoints"
     first, warm, last = (load_file(str(ck / n / "policy.safetensors")) for n in ("000000", "000001", "last"))
@@ -136,7 +136,7 @@ def test_eval_command_on_a_dapg_run_uses_held_out_seeds(dapg_run, ms3_demos, tmp
 
 def test_rlpd_mixes_demos_and_resumes_its_replay(ms3_demos, tmp_path):
     out = tmp_path / "rlpd"
-    args = ["dapg", "--algo", "rlpd", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out),
+    args = ["rl", "--algo", "rlpd", "--task", "PickCube-v1", "--demos", str(ms3_demos), "--out", str(out),
             "--workers", "1", "--learning-starts", "50", "--critic-warmup", "10", "--batch-size", "32", *TINY]
     assert main([*args, "--total-env-steps", "200"]) == 0
     r = rows(out)
@@ -371,73 +371,6 @@ def test_demo_resets_reach_the_env_processes_and_their_autoresets(dapg_run):
             assert ended >= 2
         finally:
             envs.close()
-
-
-def test_runs_made_before_an_option_existed_resume_only_with_what_they_did():
-    from dpr_models.rl.config import RLConfig
-    from dpr_models.rl.train import _check_resume
-
-    def now(**kw):
-        return RLConfig(task="StackCube-v1", demos=Path("d"), out=Path("o"), **kw).to_json()
-
-    before_resets = {k: v for k, v in now().items() if not k.startswith(("demo_reset", "demo_horizon", "reverse_"))}
-    _check_resume(before_resets, now(), Path("o"))  # the demo-reset options' defaults change nothing without them
-    with pytest.raises(ValueError, match="--demo-resets 0.5 "):
-        _check_resume(before_resets, now(demo_resets=0.5), Path("o"))
-    before_limits = {k: v for k, v in now(demo_resets=0.5).items() if not k.startswith("demo_horizon")}
-    with pytest.raises(ValueError, match="--demo-horizon-ratio 3.0 "):  # it ran to the task's horizon
-        _check_resume(before_limits, now(demo_resets=0.5), Path("o"))
-    _check_resume(before_limits, now(demo_resets=0.5, demo_horizon_ratio=0.0), Path("o"))
-    before_k = {k: v for k, v in now(demo_resets=0.5).items() if k != "demo_reset_trajectories"}  # from every demo
-    _check_resume(before_k, now(demo_resets=0.5), Path("o"))
-    with pytest.raises(ValueError, match="--demo-reset-trajectories 10 "):
-        _check_resume(before_k, now(demo_resets=0.5, demo_reset_trajectories=10), Path("o"))
-    before_until = {k: v for k, v in now().items() if k != "demo_until"}  # its demos were cut at their success
-    _check_resume(before_until, now(), Path("o"))
-    with pytest.raises(ValueError, match="--demo-until end "):
-        _check_resume(before_until, now(demo_until="end"), Path("o"))
-    before_warmup = {k: v for k, v in now().items() if k != "value_warmup"}  # its policy moved from iteration 1
-    _check_resume(before_warmup, now(), Path("o"))
-    with pytest.raises(ValueError, match="--value-warmup 2 "):
-        _check_resume(before_warmup, now(value_warmup=2), Path("o"))
-    before_plr = {k: v for k, v in now().items() if k != "policy_lr"}  # its policy learned at --lr
-    _check_resume(before_plr, now(), Path("o"))
-    with pytest.raises(ValueError, match="--policy-lr 3e-05 "):
-        _check_resume(before_plr, now(policy_lr=3e-5), Path("o"))
-    # defaults are compared as what they resolve to: the same network and optimiser resume either way
-    _check_resume(now(), now(policy_activation="tanh", policy_lr=3e-4), Path("o"))
-    _check_resume(now(policy_activation="tanh", policy_lr=3e-4), now(), Path("o"))
-    _check_resume(now(algo="rlpd"), now(algo="rlpd", policy_activation="relu"), Path("o"))
-    with pytest.raises(ValueError, match="--policy-activation relu "):  # auto is tanh for dapg
-        _check_resume(now(), now(policy_activation="relu"), Path("o"))
-    with pytest.raises(ValueError, match="--policy-lr 0.0001 "):
-        _check_resume(now(), now(policy_lr=1e-4), Path("o"))
-    with pytest.raises(ValueError) as e:  # what resolves apart only through another option is not named
-        _check_resume(now(), now(lr=1e-4, algo="rlpd"), Path("o"))
-    assert "--lr 0.0001 " in str(e.value) and "--algo rlpd " in str(e.value)
-    assert "policy" not in str(e.value)
-
-
-def test_reverse_curriculum_moves_a_mastered_start_back_and_resumes():
-    from dpr_models.rl.curriculum import ReverseCurriculum
-
-    c = ReverseCurriculum(np.array([10, 4]), step=3, threshold=0.75, window=4)
-    assert c.pointers.tolist() == [9, 3] and c.remaining() == 1.0
-    for ok in (True, True, False, True):
-        c.record(0, 9, ok)
-    c.record(0, 5, True)  # not from the current start: ignored
-    for ok in (True, False, False, True):
-        c.record(1, 3, ok)
-    assert c.advance() and c.pointers.tolist() == [6, 3]  # 3 of 4 moves demo 0; 2 of 4 keeps demo 1
-    again = ReverseCurriculum(np.array([10, 4]), step=3, threshold=0.75, window=4)
-    again.load_state_dict(json.loads(json.dumps(c.state_dict())))
-    assert again.pointers.tolist() == [6, 3] and [list(r) for r in again.recent] == [[], [True, False, False, True]]
-    for _ in range(4):
-        again.record(1, 3, True)
-    assert again.advance() and again.pointers.tolist() == [6, 0]  # never before the first step
-    for _ in range(4):
-        again.record(1, 0, True)
-    assert not again.advance() and again.pointers[1] == 0
 
 
 def test_a_reverse_curriculum_run_reports_demo_started_episodes_and_keeps_its_state(ms3_demos, tmp_path, capsys):
