@@ -59,7 +59,7 @@ def run_folder(checkpoint: Path) -> Path:
     return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint
 
 
-RUN_KINDS = {"pretrain": "a dpr-train pretrain run", "bc": "a dpr-train bc run", "rl": "a dpr-train dapg run"}
+RUN_KINDS = {"pretrain": "a dpr-train pretrain run", "bc": "a dpr-train bc run", "rl": "a dpr-train rl run"}
 
 
 def run_kind(out: Path) -> str | None:

@@ -1,4 +1,4 @@
-"""Learning curves of run folders (`dpr-train dapg` / `dpr-train bc`): each run's evaluated metrics.csv rows, a
+"""Learning curves of run folders (`dpr-train rl` / `dpr-train bc`): each run's evaluated metrics.csv rows, a
 summary of them (best, where it was reached, the first evaluation at a target) and a plot of success rate against
 progress and wall time. pipelines/recipes/plot_runs.py and pipelines/benchmarks/bench_dapg.py draw with it."""
 

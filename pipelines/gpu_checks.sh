@@ -7,7 +7,7 @@
 #    against the CPU loader, 224 and 112 px;
 # 2. bench_pretrain on cuda (bf16): instance / moco / pixcontrast / pixpro / dpr (and pri3d on 1 worker) samples/s at 112 and 224, with augment=device-decode;
 # 3. a short dpr pretraining run on cuda through dpr-train's code path, resumed once (bf16, checkpoints);
-# 4. RL experts: 100 motion-planned PickCube-v1 demos, then `dpr-train dapg` on physx_cuda with 1024 GPU envs
+# 4. RL experts: 100 motion-planned PickCube-v1 demos, then `dpr-train rl` on physx_cuda with 1024 GPU envs
 #    (target: >= 90% success on held-out seeds within 10 minutes), then its eval on GPU envs.
 # 5. the visual policy: the visual BC recipe at the paper's 128x128 on CUDA: 300 PickCube-v1 demos from the shipped DAPG
 #    expert (two cameras), `dpr-train bc` (scratch ResNet18, proprio injection, random shift, bf16) for up to
@@ -64,7 +64,7 @@ if want dapg; then
     --sim-backend physx_cuda --no-progress
 fi
 if want bc; then
-  LIMIT=240 run bc_demos $PY -m dpr_data.cli collect-demos --task PickCube-v1 --expert dapg:experts/PickCube-v1 \
+  LIMIT=240 run bc_demos $PY -m dpr_data.cli collect-demos --task PickCube-v1 --expert rl:experts/PickCube-v1 \
     --num-trajectories 300 --image-size 128 --max-episode-steps 50 --out bench_out/gpu_bc_demos --workers "$W" \
     --no-progress
   rm -rf bench_out/gpu_bc

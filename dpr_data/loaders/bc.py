@@ -52,7 +52,7 @@ def check_has_images(manifest_extra: dict, root) -> None:
     """A BC policy reads the camera views: a state-only demos build (collect-demos --no-cameras) has none."""
     if state_only(manifest_extra):
         raise DprDataError(f"{root}: {STATE_ONLY}: no camera images for a BC "
-                           "policy (collect the demos with their cameras; state experts train on it with dpr-train dapg)")
+                           "policy (collect the demos with their cameras; state experts train on it with dpr-train rl)")
 
 
 def random_shift(view: np.ndarray, pad: int, dy: int, dx: int) -> np.ndarray:

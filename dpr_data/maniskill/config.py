@@ -68,8 +68,8 @@ class CollectDemosConfig(DemosOutput):
     task: str
     """ManiSkill 3 task id, e.g. PickCube-v1, StackCube-v1."""
     expert: str = "motion-planning"
-    """motion-planning (ManiSkill's own Panda solutions), policy:PATH (a dpr-train bc run or checkpoint), dapg:RUN or
-    rlpd:RUN (a dpr-train dapg state expert), or any NAME:PATH registered under the dpr.experts entry points; a
+    """motion-planning (ManiSkill's own Panda solutions), policy:PATH (a dpr-train bc run or checkpoint), rl:RUN
+    (a dpr-train rl state expert; dapg:RUN and rlpd:RUN too), or any NAME:PATH registered under the dpr.experts entry points; a
     saved policy is rolled out in the recording env (see experts/policy.py)."""
     num_trajectories: int = 10
     """Successful trajectories to keep."""
@@ -81,7 +81,7 @@ class CollectDemosConfig(DemosOutput):
     """Also record each camera's depth (uint16 mm)."""
     cameras: bool = True
     """Render the camera views. --no-cameras: a state-only build (seeds, actions, proprioception; no images), the
-    demos a state expert (`dpr-train dapg`) learns from, made without the renderer (BC needs the images)."""
+    demos a state expert (`dpr-train rl`) learns from, made without the renderer (BC needs the images)."""
     shader: Literal["minimal", "default", "rt", "rt-med", "rt-fast"] = "minimal"
     """SAPIEN shader pack of the cameras: minimal (ManiSkill's default for sensors, fastest), default, or the ray
     tracers (rt*: a GPU renderer's job)."""

@@ -1,6 +1,6 @@
 """The paper's demonstration set, as one recipe.
 
-    python pipelines/recipes/paper_demos.py OUT [--workers 8] [--scale 0.01] [--ms2-dir DIR] [--ycb-expert dapg:RUN]
+    python pipelines/recipes/paper_demos.py OUT [--workers 8] [--scale 0.01] [--ms2-dir DIR] [--ycb-expert rl:RUN]
                                         [--motion-planning]
 
 - PickCube-v1 1000 and StackCube-v1 1000 trajectories by the state experts shipped in experts/<task>/ (the
@@ -8,7 +8,7 @@
   a weaker expert may take more attempts: up to 3 x N / the success rate its run evaluated), or by ManiSkill's motion
   planner with --motion-planning or where no expert is shipped.
 - PickSingleYCB-v1 6500, when the YCB assets are in MS_ASSET_DIR and an expert is given (--ycb-expert
-  dapg:RUN, rlpd:RUN or policy:PATH: ManiSkill 3.0.1 ships no motion-planning solution for it); otherwise
+  rl:RUN or policy:PATH: ManiSkill 3.0.1 ships no motion-planning solution for it); otherwise
   reported and skipped.
 - Fill-v0, Hang-v0, Excavate-v0 (190 motion-planned trajectories each) from ManiSkill 2 files replayed with
   ManiSkill 2's own tool (`python -m mani_skill2.trajectory.replay_trajectory -o rgbd -c pd_ee_delta_pose`
@@ -37,7 +37,7 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--scale", type=float, default=1.0)
     ap.add_argument("--ms2-dir", type=Path)
-    ap.add_argument("--ycb-expert", help="dapg:RUN, rlpd:RUN or policy:PATH of a PickSingleYCB-v1 expert")
+    ap.add_argument("--ycb-expert", help="rl:RUN or policy:PATH of a PickSingleYCB-v1 expert")
     ap.add_argument("--motion-planning", action="store_true", help="ManiSkill's planner even where an expert is shipped")
     a = ap.parse_args()
     failed = 0
@@ -47,7 +47,7 @@ def main() -> int:
             expert = a.ycb_expert or expert_for(task)
             if not expert:
                 print(f"{task}: skipped: ManiSkill ships no motion-planning solution for it; give --ycb-expert "
-                      "dapg:RUN", file=sys.stderr)
+                      "rl:RUN", file=sys.stderr)
                 continue
         try:
             m = collect_demos(CollectDemosConfig(task=task, out=a.out, num_trajectories=max(1, round(n * a.scale)),

@@ -3,7 +3,7 @@ line per run, and a summary table (best, where it was reached, the first evaluat
 
     python pipelines/recipes/plot_runs.py RUN [RUN ...] [--label NAME ...] [--out curves.png] [--target 0.6] [--title T]
 
-`dpr-train dapg` runs (progress in env steps; a shipped expert's too: experts/PickCube-v1) or `dpr-train bc` runs
+`dpr-train rl` runs (progress in env steps; a shipped expert's too: experts/PickCube-v1) or `dpr-train bc` runs
 (progress in epochs), one kind per plot; bench_dapg.py draws its runs with the same code.
 """
 
@@ -20,7 +20,7 @@ from dpr_models.curves import curve, plot_curves, print_summary, progress_key, s
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("runs", nargs="+", type=Path, help="dpr-train dapg or dpr-train bc run folders")
+    ap.add_argument("runs", nargs="+", type=Path, help="dpr-train rl or dpr-train bc run folders")
     ap.add_argument("--label", nargs="+", help="a name per run (default: the folder's name)")
     ap.add_argument("--out", type=Path, default=Path("curves.png"))
     ap.add_argument("--target", type=float, default=0.9, help="the dashed line, and the table's 'env steps to' column")
@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     curves, tasks = {}, set()
     for run, name in zip(a.runs, labels):
         if not (run / "metrics.csv").is_file():
-            print(f"plot_runs: error: {run}: no metrics.csv (not a dpr-train dapg or bc run folder)", file=sys.stderr)
+            print(f"plot_runs: error: {run}: no metrics.csv (not a dpr-train rl or bc run folder)", file=sys.stderr)
             return 1
         try:
             curves[name] = curve(run)

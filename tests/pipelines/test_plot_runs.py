@@ -50,7 +50,7 @@ def test_the_table_and_plot_follow_the_runs_metrics(tmp_path):
 def test_a_folder_that_is_not_a_run_and_a_foreign_csv_are_one_line(tmp_path):
     r = plot(tmp_path / "nothing", "--out", tmp_path / "c.png")
     assert r.returncode == 1 and r.stderr.strip() == f"plot_runs: error: {tmp_path / 'nothing'}: no metrics.csv " \
-                                                     "(not a dpr-train dapg or bc run folder)", r.stderr
+                                                     "(not a dpr-train rl or bc run folder)", r.stderr
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "metrics.csv").write_text("step,loss\n1,0.5\n")
     r = plot(tmp_path / "other", "--out", tmp_path / "c.png")

@@ -244,7 +244,7 @@ def test_an_out_holding_another_kind_of_run_is_refused(shards, tmp_path):
     (other / "checkpoints" / "last").mkdir(parents=True)
     (other / "config.json").write_text(json.dumps({"kind": "dpr-rl-expert", "task": "PickCube-v1"}))
     for resume in (False, True):
-        with pytest.raises(ValueError, match="holds a dpr-train dapg run, not a dpr-train pretrain run"):
+        with pytest.raises(ValueError, match="holds a dpr-train rl run, not a dpr-train pretrain run"):
             train(cfg(shards, other, max_steps=1, resume=resume))
     (tmp_path / "afile").write_text("x")
     with pytest.raises(ValueError, match="afile: exists and is not a folder; choose another --out"):
