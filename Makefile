@@ -23,13 +23,13 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(BIN)/ruff check dpr_data dpr_models pipelines tests
+	$(BIN)/ruff check dpr_data dpr_models pipelines tests tools
 	@# -n auto: one pytest worker per core, each test file whole on one (tests/conftest.py groups them)
 	$(BIN)/python -m pytest -q -rs --durations=15 -n auto --dist loadgroup   # -rs: say why anything was skipped
 
 # The edit loop: no simulator, no Ray, no S3 server, no whole pipeline (tests/conftest.py puts each test in its tiers)
 test-fast: $(STAMP)
-	$(BIN)/ruff check dpr_data dpr_models pipelines tests
+	$(BIN)/ruff check dpr_data dpr_models pipelines tests tools
 	DPR_TEST_TIER=fast $(BIN)/python -m pytest -q -rs --durations=10 -n auto --dist loadgroup \
 	  -m 'not slow and not sim and not render and not ray and not s3 and not e2e'
 

@@ -59,6 +59,14 @@ def run_folder(checkpoint: Path) -> Path:
     return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint
 
 
+def shown_checkpoint(checkpoint: Path) -> str:
+    """A checkpoint as an evaluation records it: RUN/checkpoints/NAME as `checkpoints/NAME` (so the record names no
+    machine's folders and stays true when the run moves or ships), any other folder as given."""
+    checkpoint = Path(checkpoint)
+    run = run_folder(checkpoint)
+    return str(checkpoint.relative_to(run)) if run != checkpoint else str(checkpoint)
+
+
 RUN_KINDS = {"pretrain": "a dpr-train pretrain run", "bc": "a dpr-train bc run", "rl": "a dpr-train rl run"}
 
 
@@ -101,7 +109,8 @@ def resolve_run_checkpoint(path: Path, which: str, weights: str, kind: str) -> P
                      "checkpoint folder)")
 
 
-def _contiguous(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def cpu_tensors(d: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A state dict as contiguous CPU tensors (what safetensors saves)."""
     return {k: v.detach().contiguous().cpu() for k, v in d.items()}
 
 
@@ -115,26 +124,35 @@ def link(parent: Path, name: str, target: str) -> None:
         faults.point("checkpoint")
 
 
-def save_checkpoint(directory: Path, model: torch.nn.Module, encoder: torch.nn.Module, optimizer: torch.optim.Optimizer,
-                    config: dict, state: dict, link_last: bool = True) -> Path:
-    """Write atomically (a temporary folder renamed into place) and point <parent>/last at it (unless link_last
-    is False: the caller links it once everything that belongs to the checkpoint is written)."""
+def write_checkpoint(directory: Path, tensors: dict[str, dict[str, torch.Tensor]], config: dict, state: dict) -> Path:
+    """A checkpoint folder written atomically (a temporary folder renamed into place): each of `tensors`
+    ({file name: tensors}) as safetensors, config.json and state.json. Every trainer's checkpoints go through here."""
     directory = Path(directory)
     tmp = directory.with_name(f".{directory.name}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    save_file(_contiguous(model.state_dict()), str(tmp / "model.safetensors"))
-    enc = encoder.torchvision_state_dict() if hasattr(encoder, "torchvision_state_dict") else encoder.state_dict()
-    save_file(_contiguous(enc), str(tmp / "encoder.safetensors"))  # torchvision's key layout (encoders.py)
-    save_file(optimizer_tensors(optimizer), str(tmp / "optimizer.safetensors"))
-    rng = {"cpu": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        rng.update({f"cuda{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
-    save_file(rng, str(tmp / "rng.safetensors"))
+    for name, t in tensors.items():
+        save_file(t, str(tmp / name))
     (tmp / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
     (tmp / "state.json").write_text(json.dumps(state, indent=1, sort_keys=True))
     shutil.rmtree(directory, ignore_errors=True)
     os.replace(tmp, directory)
+    return directory
+
+
+def save_checkpoint(directory: Path, model: torch.nn.Module, encoder: torch.nn.Module, optimizer: torch.optim.Optimizer,
+                    config: dict, state: dict, link_last: bool = True) -> Path:
+    """Write atomically (write_checkpoint) and point <parent>/last at it (unless link_last is False: the caller
+    links it once everything that belongs to the checkpoint is written)."""
+    enc = encoder.torchvision_state_dict() if hasattr(encoder, "torchvision_state_dict") else encoder.state_dict()
+    rng = {"cpu": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        rng.update({f"cuda{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
+    directory = write_checkpoint(directory, {
+        "model.safetensors": cpu_tensors(model.state_dict()),
+        "encoder.safetensors": cpu_tensors(enc),  # torchvision's key layout (encoders.py)
+        "optimizer.safetensors": optimizer_tensors(optimizer),
+        "rng.safetensors": rng}, config, state)
     if link_last:
         link(directory.parent, "last", directory.name)
     return directory

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from dpr_data.tables import print_table
 
-COLUMNS = ("env_steps", "seconds", "success_rate")  # a dapg run's metrics.csv
+COLUMNS = ("env_steps", "seconds", "success_rate")  # an rl run's metrics.csv
 BC_COLUMNS = ("epoch", "success_rate")  # a bc run's (runs from before its `seconds` column plot without hours)
 PROGRESS = {"env_steps": ("env steps", 1e6, "env steps (millions)"), "epochs": ("epochs", 1, "epochs")}
 

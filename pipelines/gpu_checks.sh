@@ -55,7 +55,7 @@ if want dapg; then
   LIMIT=240 run dapg_demos $PY -m dpr_data.cli collect-demos --task PickCube-v1 --num-trajectories 100 \
     --out bench_out/gpu_demos --workers "$W" --no-progress
   rm -rf bench_out/gpu_dapg
-  LIMIT=${DAPG_LIMIT:-600} run dapg_cuda $PY -m dpr_models.cli dapg --task PickCube-v1 \
+  LIMIT=${DAPG_LIMIT:-600} run dapg_cuda $PY -m dpr_models.cli rl --task PickCube-v1 \
     --demos bench_out/gpu_demos/PickCube-v1 --out bench_out/gpu_dapg --sim-backend physx_cuda --num-envs 1024 \
     --device "$DEVICE" --steps-per-iteration 51200 --minibatch-size 1600 --max-episode-steps 100 \
     --total-env-steps 50000000 --eval-every 5 --eval-episodes 100 --no-progress

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any, Literal
 
@@ -155,26 +156,44 @@ def parse_manifest(text: str | None, path: str, out: str) -> Manifest:
 # still resume): an absent one is shown as its default.
 LATER_DEFAULTS = {"depth_codec": "png"}
 
+# Experts named two ways: the dpr.experts loaders `dapg` and `rlpd` (the earlier names of `rl`) load any
+# `dpr-train rl` run as `rl` does, so demos collected with --expert dapg:RUN are the build --expert rl:RUN makes.
+RL_EXPERT_ALIASES = re.compile(r"^(?:dapg|rlpd):")
+
+
+def comparable_config(config: dict) -> dict:
+    """A build's options as two builds are compared: an expert named by an alias as the name it stands for."""
+    expert = config.get("expert")
+    if isinstance(expert, str) and RL_EXPERT_ALIASES.match(expert):
+        return {**config, "expert": RL_EXPERT_ALIASES.sub("rl:", expert)}
+    return config
+
+
+def same_build(old: Manifest | None, kind: str, config: dict) -> bool:
+    """Whether `old` (a manifest, or None) is a build of `kind` made with the options `config`."""
+    return old is not None and old.kind == kind and comparable_config(old.config) == comparable_config(config)
+
 
 def config_diff(old: dict, new: dict) -> str:
     """The options that differ; one absent from a config shows as "(not set)" (collect-demos leaves cameras out
     of a camera build's options, and the camera options out of a state-only one's), or as its default for the
     options of LATER_DEFAULTS."""
     keys = sorted(set(old) | set(new))
+    a, b = comparable_config(old), comparable_config(new)
 
     def show(d: dict, k: str) -> str:
         if k in d:
             return repr(d[k])
         return f"{LATER_DEFAULTS[k]!r} (the default)" if k in LATER_DEFAULTS else "(not set)"
 
-    return ", ".join(f"{k}: {show(old, k)} -> {show(new, k)}" for k in keys if old.get(k, ...) != new.get(k, ...))
+    return ", ".join(f"{k}: {show(old, k)} -> {show(new, k)}" for k in keys if a.get(k, ...) != b.get(k, ...))
 
 
 def refuse_other_build(where, old: Manifest | None, kind: str, config: dict) -> None:
     """An OutputError naming what differs when the build at `where` (its manifest `old`) is of another kind or
     was made with other options than `config`; nothing when it is the same build. The one refusal of a folder and
     of a store."""
-    if old is not None and old.kind == kind and old.config == config:
+    if same_build(old, kind, config):
         return
     what = config_diff(old.config, config) if old is not None and old.kind == kind else \
         f"kind {old.kind}" if old is not None else "unreadable manifest"

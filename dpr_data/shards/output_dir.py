@@ -21,7 +21,7 @@ from typing import Callable
 
 from ..errors import OutputError, ShardError
 from ..storage import is_url
-from .manifest import MANIFEST_NAME, Manifest, read_manifest, refuse_other_build
+from .manifest import MANIFEST_NAME, Manifest, read_manifest, refuse_other_build, same_build
 
 
 def remove_temporaries(out: Path) -> None:
@@ -49,7 +49,7 @@ def prepare_output(out: Path, kind: str, config: dict, overwrite: bool, clear: C
             if not overwrite:
                 raise OutputError(f"{e}; pass --overwrite to rebuild {out}") from None
             old = None
-        if old is not None and old.kind == kind and old.config == config:
+        if same_build(old, kind, config):
             remove_temporaries(out)
             return old
         if not overwrite:
@@ -91,7 +91,7 @@ def begin_output(out, kind: str, config: dict, overwrite: bool,
                 staged = read_manifest(stage)
             except ShardError:
                 staged = None
-            if staged is not None and staged.kind == kind and staged.config == config:
+            if same_build(staged, kind, config):
                 if staged.complete:  # complete, killed before its swap began
                     commit_output(stage, out, clear)
                     return prepare_output(out, kind, config, False, clear), out
@@ -102,7 +102,7 @@ def begin_output(out, kind: str, config: dict, overwrite: bool,
             old = read_manifest(out)
         except ShardError:
             old = None
-        if old is None or old.kind != kind or old.config != config:
+        if not same_build(old, kind, config):
             return prepare_output(stage, kind, config, True, clear), stage
     return prepare_output(out, kind, config, overwrite, clear), out
 

@@ -41,7 +41,7 @@ from dpr_data.loaders import (
     worker_pool,
 )
 
-from ..checkpoint import resolve_run_checkpoint, run_folder
+from ..checkpoint import resolve_run_checkpoint, run_folder, shown_checkpoint
 from ..devices import resolve_device, to_device, torch_threads
 from ..policy.config import PolicyConfig
 from ..policy.policy import BCPolicy
@@ -243,7 +243,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, demos: str | os.PathLike,
                 video_files.append(str(write_video(video_dir / f"episode-{i:03d}-seed-{s}", videos[s], opts.video_format)))
     rate = lambda k: float(np.mean([e[k] for e in episodes]))  # noqa: E731
     return {
-        "task": obs.task, "checkpoint": str(checkpoint), "epoch": cfg.get("epoch"),
+        "task": obs.task, "checkpoint": shown_checkpoint(checkpoint), "epoch": cfg.get("epoch"),
         "success_rate": rate(PAPER_METRIC), "success_rate_metric": PAPER_METRIC,
         "success_once": rate("success_once"),
         "success_at_end": None if opts.end_at_success else rate("success_at_end"),

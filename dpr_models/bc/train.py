@@ -127,56 +127,58 @@ def train(cfg: BCConfig) -> dict:
     autocast = bf16_autocast(device, cfg.bf16)
     row: dict = {"epoch": start - 1, "nothing_to_do": True}  # replaced by the first epoch's metrics
     bar = tqdm(total=total, initial=step, unit="step", desc="bc", disable=not cfg.progress, dynamic_ncols=True)
-    policy.train()
-    for epoch in range(start, cfg.epochs):
-        loader.set_epoch(epoch)
-        t, seen, loss_sum = time.perf_counter(), 0, 0.0
-        for batch in loader:
-            b = to_device(batch, device)
-            lr = cosine_lr(step, total, cfg.lr, cfg.final_lr, 0.0)
-            for g in optimizer.param_groups:
-                g["lr"] = lr * g.get("lr_mult", 1.0)
-            with autocast:
-                loss = bc_loss(policy, b)
-            value = float(loss.detach())
-            check_finite_loss(value, f"{out}: epoch {epoch}, step {step}", ckpts / "last")  # before the update
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            step += 1
-            seen += len(batch["key"])
-            loss_sum += value * len(batch["key"])
-            bar.update()
-            bar.set_postfix(epoch=epoch, loss=f"{loss_sum / seen:.4f}")
-        row = {"epoch": epoch, "step": step, "train_loss": loss_sum / max(1, seen), "lr": lr,
-               "samples_per_s": seen / (time.perf_counter() - t),
-               "val_loss": validation_loss(policy, val, device, autocast)}
-        name = f"{epoch:05d}"
-        check_finite_weights(policy, f"{out}: epoch {epoch}", ckpts / "last")
-        # `last` moves to this epoch only once its evaluation, state and metrics are written: a run killed
-        # anywhere before that redoes the whole epoch (deterministically) on --resume
-        save_checkpoint(ckpts / name, policy, policy.encoder, optimizer, {**config, "epoch": epoch},
-                        {"epoch": epoch, "step": step, "best": best}, link_last=False)
-        if cfg.evaluates(epoch):
-            res = evaluate_checkpoint(ckpts / name, cfg.demos, cfg.evaluation, str(device),
-                                      video_dir=out / "videos" / f"epoch-{epoch:04d}" if cfg.evaluation.save_videos else None,
-                                      progress=cfg.progress)
-            res["epoch"] = epoch
-            (out / "evals").mkdir(exist_ok=True)
-            write_json_atomic(out / "evals" / f"epoch-{epoch:04d}.json", res)
-            row.update(success_rate=res["success_rate"], success_at_end=res["success_at_end"],
-                       mean_return=res["mean_return"])
-            if best is None or res["success_rate"] > best["success_rate"]:
-                best = {"epoch": epoch, "checkpoint": name, "success_rate": res["success_rate"]}
-                link(ckpts, "best", name)
-                write_json_atomic(out / "eval.json", res)
-            # the state saved with this epoch must know the best (a resume continues from it)
-            write_json_atomic(ckpts / name / "state.json", {"epoch": epoch, "step": step, "best": best})
-        row["seconds"] = time.perf_counter() - clock
-        run.log(row, epoch, "epoch")
-        link(ckpts, "last", name)
-        prune_checkpoints(ckpts, linked=("last", "best"))  # only the checkpoints last and best point at
-        log.info("epoch %d: %s", epoch, row)
-    bar.close()
-    run.close()
+    try:
+        policy.train()
+        for epoch in range(start, cfg.epochs):
+            loader.set_epoch(epoch)
+            t, seen, loss_sum = time.perf_counter(), 0, 0.0
+            for batch in loader:
+                b = to_device(batch, device)
+                lr = cosine_lr(step, total, cfg.lr, cfg.final_lr, 0.0)
+                for g in optimizer.param_groups:
+                    g["lr"] = lr * g.get("lr_mult", 1.0)
+                with autocast:
+                    loss = bc_loss(policy, b)
+                value = float(loss.detach())
+                check_finite_loss(value, f"{out}: epoch {epoch}, step {step}", ckpts / "last")  # before the update
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                step += 1
+                seen += len(batch["key"])
+                loss_sum += value * len(batch["key"])
+                bar.update()
+                bar.set_postfix(epoch=epoch, loss=f"{loss_sum / seen:.4f}")
+            row = {"epoch": epoch, "step": step, "train_loss": loss_sum / max(1, seen), "lr": lr,
+                   "samples_per_s": seen / (time.perf_counter() - t),
+                   "val_loss": validation_loss(policy, val, device, autocast)}
+            name = f"{epoch:05d}"
+            check_finite_weights(policy, f"{out}: epoch {epoch}", ckpts / "last")
+            # `last` moves to this epoch only once its evaluation, state and metrics are written: a run killed
+            # anywhere before that redoes the whole epoch (deterministically) on --resume
+            save_checkpoint(ckpts / name, policy, policy.encoder, optimizer, {**config, "epoch": epoch},
+                            {"epoch": epoch, "step": step, "best": best}, link_last=False)
+            if cfg.evaluates(epoch):
+                res = evaluate_checkpoint(ckpts / name, cfg.demos, cfg.evaluation, str(device),
+                                          video_dir=out / "videos" / f"epoch-{epoch:04d}" if cfg.evaluation.save_videos else None,
+                                          progress=cfg.progress)
+                res["epoch"] = epoch
+                (out / "evals").mkdir(exist_ok=True)
+                write_json_atomic(out / "evals" / f"epoch-{epoch:04d}.json", res)
+                row.update(success_rate=res["success_rate"], success_at_end=res["success_at_end"],
+                           mean_return=res["mean_return"])
+                if best is None or res["success_rate"] > best["success_rate"]:
+                    best = {"epoch": epoch, "checkpoint": name, "success_rate": res["success_rate"]}
+                    link(ckpts, "best", name)
+                    write_json_atomic(out / "eval.json", res)
+                # the state saved with this epoch must know the best (a resume continues from it)
+                write_json_atomic(ckpts / name / "state.json", {"epoch": epoch, "step": step, "best": best})
+            row["seconds"] = time.perf_counter() - clock
+            run.log(row, epoch, "epoch")
+            link(ckpts, "last", name)
+            prune_checkpoints(ckpts, linked=("last", "best"))  # only the checkpoints last and best point at
+            log.info("epoch %d: %s", epoch, row)
+    finally:
+        bar.close()
+        run.close()
     return {**row, "best": best}

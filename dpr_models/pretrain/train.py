@@ -103,39 +103,41 @@ def train(cfg: PretrainConfig) -> dict:
                disable=not cfg.progress or rank != 0, dynamic_ncols=True)
     row: dict = {"step": step, "nothing_to_do": True}  # replaced by the first step's metrics
     autocast = bf16_autocast(device, cfg.bf16, warn=rank == 0)
-    t = time.perf_counter()
-    while step < last_stop:
-        epoch = loader.epoch
-        views.resolution = cfg.resolution(epoch)
-        for batch in loader:
-            batch = finish(batch, device, views.resolution)
-            lr = cosine_lr(step, total, cfg.lr, cfg.final_lr, cfg.warmup_fraction)
-            m = cfg.moco_momentum if cfg.method == "moco" else momentum(step, total, cfg.momentum_start)
-            with autocast:
-                res = train_step(model, ddp, optimizer, batch, cfg, lr, m, world)
-            step += 1
-            now = time.perf_counter()
-            row = {"step": step, "epoch": epoch, "resolution": views.resolution, "lr": lr, "momentum": m,
-                   "samples_per_s": cfg.batch_size / (now - t), **{k: float(v.detach()) for k, v in res.items()}}
-            ratios = list(optimizer.last_trust_ratios.values())
-            if ratios:
-                row.update(trust_ratio_mean=sum(ratios) / len(ratios), trust_ratio_min=min(ratios),
-                           trust_ratio_max=max(ratios))
-            t = now
-            check_finite_loss(row["loss"], f"{out}: step {step}", ckpts / "last")  # before this step is saved
-            if rank == 0:
-                run.log(row, step, "step")
-                bar.update()
-                bar.set_postfix(loss=f"{row['loss']:.3f}", res=row["resolution"])
-                if step % cfg.checkpoint_every == 0 or step == last_stop:
-                    check_finite_weights(model, f"{out}: step {step}", ckpts / "last")
-                    save_checkpoint(ckpts / f"{step:08d}", model, model.encoder, optimizer, cfg.to_json(),
-                                    {"step": step, "loader": loader.state_dict(), "data": data})
-                    prune_checkpoints(ckpts, cfg.keep_checkpoints or None)  # 0: keep all
-            if step == last_stop:
-                break
-    bar.close()
-    run.close()
+    try:
+        t = time.perf_counter()
+        while step < last_stop:
+            epoch = loader.epoch
+            views.resolution = cfg.resolution(epoch)
+            for batch in loader:
+                batch = finish(batch, device, views.resolution)
+                lr = cosine_lr(step, total, cfg.lr, cfg.final_lr, cfg.warmup_fraction)
+                m = cfg.moco_momentum if cfg.method == "moco" else momentum(step, total, cfg.momentum_start)
+                with autocast:
+                    res = train_step(model, ddp, optimizer, batch, cfg, lr, m, world)
+                step += 1
+                now = time.perf_counter()
+                row = {"step": step, "epoch": epoch, "resolution": views.resolution, "lr": lr, "momentum": m,
+                       "samples_per_s": cfg.batch_size / (now - t), **{k: float(v.detach()) for k, v in res.items()}}
+                ratios = list(optimizer.last_trust_ratios.values())
+                if ratios:
+                    row.update(trust_ratio_mean=sum(ratios) / len(ratios), trust_ratio_min=min(ratios),
+                               trust_ratio_max=max(ratios))
+                t = now
+                check_finite_loss(row["loss"], f"{out}: step {step}", ckpts / "last")  # before this step is saved
+                if rank == 0:
+                    run.log(row, step, "step")
+                    bar.update()
+                    bar.set_postfix(loss=f"{row['loss']:.3f}", res=row["resolution"])
+                    if step % cfg.checkpoint_every == 0 or step == last_stop:
+                        check_finite_weights(model, f"{out}: step {step}", ckpts / "last")
+                        save_checkpoint(ckpts / f"{step:08d}", model, model.encoder, optimizer, cfg.to_json(),
+                                        {"step": step, "loader": loader.state_dict(), "data": data})
+                        prune_checkpoints(ckpts, cfg.keep_checkpoints or None)  # 0: keep all
+                if step == last_stop:
+                    break
+    finally:
+        bar.close()
+        run.close()
     return row
 
 

@@ -19,7 +19,7 @@ from safetensors.torch import load_file
 
 from dpr_data.loaders import DataError
 
-from ..checkpoint import resolve_run_checkpoint, run_folder
+from ..checkpoint import resolve_run_checkpoint, run_folder, shown_checkpoint
 from .config import ALGOS
 from .envs import make_envs, state_obs
 from .evaluate import eval_seeds, run_eval
@@ -28,7 +28,7 @@ from .networks import GaussianPolicy
 
 def resolve(path: Path, which: str = "best") -> Path:
     """A checkpoint folder (policy.safetensors + config.json), or RUN/checkpoints/<which> (best falls back to last)."""
-    return resolve_run_checkpoint(path, which, "policy.safetensors", "dapg")
+    return resolve_run_checkpoint(path, which, "policy.safetensors", "rl")
 
 
 def load_state_policy(checkpoint: Path, device: str | torch.device = "cpu") -> tuple[GaussianPolicy, dict]:
@@ -38,7 +38,7 @@ def load_state_policy(checkpoint: Path, device: str | torch.device = "cpu") -> t
                                 activation=cfg.get("activation"))  # absent in a run made before the option: the default
         policy.load_state_dict(load_file(str(checkpoint / "policy.safetensors"), device="cpu"))
     except (OSError, KeyError, ValueError, TypeError, RuntimeError, SafetensorError) as e:
-        raise ValueError(f"{checkpoint}: not a dapg checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
+        raise ValueError(f"{checkpoint}: not an rl checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
     return policy.to(device).eval(), cfg
 
 
@@ -112,7 +112,7 @@ def evaluate_run(cmd) -> tuple[dict, Path]:
             res = run_eval(policy.to(device), envs, seeds, device, horizon, cmd.progress, desc=f"eval {cfg['task']}")
     finally:
         envs.close()
-    res.update(task=cfg["task"], checkpoint=str(ckpt), iteration=cfg.get("iteration"), algo=cfg["algo"],
+    res.update(task=cfg["task"], checkpoint=shown_checkpoint(ckpt), iteration=cfg.get("iteration"), algo=cfg["algo"],
                eval_seed=opts.eval_seed, sim_backend=opts.sim_backend, workers=opts.workers)
     out = Path(cmd.out) if cmd.out else run_dir / f"eval-{ckpt.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)

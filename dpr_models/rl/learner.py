@@ -13,13 +13,8 @@ from dataclasses import dataclass
 import torch
 from tqdm import tqdm
 
-from ..checkpoint import load_optimizer_tensors, optimizer_tensors
+from ..checkpoint import cpu_tensors, load_optimizer_tensors, optimizer_tensors
 from .networks import GaussianPolicy
-
-
-def cpu_tensors(sd: dict) -> dict[str, torch.Tensor]:
-    """A state dict as contiguous CPU tensors (what safetensors saves)."""
-    return {k: v.detach().contiguous().cpu() for k, v in sd.items()}
 
 
 @dataclass

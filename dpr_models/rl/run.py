@@ -1,6 +1,7 @@
 """The run folder of `dpr-train rl`: the resume guard, config.json, metrics.csv and TensorBoard, the evaluations'
 files, the checkpoints (save, `last` / `best` links, pruning, restore) and the online transitions of the
-off-policy learners. Everything the trainer writes goes through here; train.py says what and when.
+off-policy learners. train.py says what and when; it writes the replayed demos (demos.safetensors) and the
+demos' metadata (dataset/) itself.
 
     RUN/config.json          the resolved config (+ obs_dim, act_dim, control_mode, robot, demo counts; without
                              config.MACHINE: where the run folder was, how the command showed its progress)
@@ -29,9 +30,9 @@ from safetensors.torch import load_file, save_file
 from dpr_data.shards.manifest import write_json_atomic
 
 from .. import runs
-from ..checkpoint import link, prune_checkpoints, refuse_other_run
+from ..checkpoint import cpu_tensors, link, prune_checkpoints, refuse_other_run, write_checkpoint
 from .config import KIND, REPLAY_OPTIONS, RLConfig, check_resume
-from .learner import Learner, cpu_tensors
+from .learner import Learner
 
 
 def read_json(path: Path) -> dict | None:
@@ -91,18 +92,10 @@ class RunFolder(runs.RunFolder):
 
     # -- checkpoints ----------------------------------------------------------------------------------------------
     def save_checkpoint(self, name: str, learner: Learner, config: dict, state: dict, gen: torch.Generator) -> Path:
-        d = self.ckpts / name
-        tmp = self.ckpts / f".{name}.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        save_file(cpu_tensors(learner.policy.state_dict()), str(tmp / "policy.safetensors"))
-        save_file(learner.training_tensors(), str(tmp / "training.safetensors"))
-        save_file({"torch": torch.get_rng_state(), "sampler": gen.get_state()}, str(tmp / "rng.safetensors"))
-        (tmp / "config.json").write_text(json.dumps(config, indent=1, sort_keys=True))
-        (tmp / "state.json").write_text(json.dumps(state, indent=1, sort_keys=True))
-        shutil.rmtree(d, ignore_errors=True)
-        os.replace(tmp, d)
-        return d
+        return write_checkpoint(self.ckpts / name, {
+            "policy.safetensors": cpu_tensors(learner.policy.state_dict()),
+            "training.safetensors": learner.training_tensors(),
+            "rng.safetensors": {"torch": torch.get_rng_state(), "sampler": gen.get_state()}}, config, state)
 
     def restore(self, learner: Learner, state: dict, gen: torch.Generator) -> None:
         """checkpoints/last into `learner` (its policy, training state, replay) and the random generators; `best`

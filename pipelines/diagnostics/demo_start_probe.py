@@ -29,6 +29,7 @@ def probe(run: Path, checkpoint: str, offsets: list[int], demos: int, steps: int
     import torch
 
     from dpr_data.loaders import check_action_size
+    from dpr_models.devices import torch_threads
     from dpr_models.rl.demos import DemoTransitions
     from dpr_models.rl.envs import make_state_env
     from dpr_models.rl.expert import load_state_policy
@@ -56,39 +57,37 @@ def probe(run: Path, checkpoint: str, offsets: list[int], demos: int, steps: int
     ends = np.append(first[1:], len(d))
     picked = list(range(min(demos, len(first))))
     env = make_state_env(cfg["task"], cfg["control_mode"], steps + 1, cfg.get("robot"))
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     rows = []
     try:
-        check_action_size(env, int(cfg["act_dim"]), str(ckpt))
-        env.reset(seed=0)
-        for k in offsets:
-            ok = tried = 0
-            taken = []  # steps to success of each start that succeeded
-            for j in picked:
-                success_step = int(np.flatnonzero(d.terminated[first[j]:ends[j]].numpy())[0])
-                i = first[j] + success_step - k + 1  # k actions before the demo's success
-                if i < first[j]:
-                    continue  # the demo is shorter than that
-                tried += 1
-                env.reset(seed=0)  # the time limit's counter; the scene is then moved to the demo's state
-                env.unwrapped.set_state(d.states[i][None])
-                obs = d.obs[i][None]
-                for t in range(steps):
-                    if replay:
-                        a = d.actions[min(i + t, ends[j] - 1)][None]
-                    else:
-                        with torch.no_grad():
-                            a = policy.act(obs)
-                    obs, _, _, _, info = env.step(a)
-                    obs = torch.as_tensor(obs).float()
-                    if bool(torch.as_tensor(info["success"]).reshape(-1)[0]):
-                        ok += 1
-                        taken.append(t + 1)
-                        break
-            rows.append({"steps_before_success": k, "demos": tried, "succeeded": ok, "steps_taken": taken})
+        with torch_threads(1):
+            check_action_size(env, int(cfg["act_dim"]), str(ckpt))
+            env.reset(seed=0)
+            for k in offsets:
+                ok = tried = 0
+                taken = []  # steps to success of each start that succeeded
+                for j in picked:
+                    success_step = int(np.flatnonzero(d.terminated[first[j]:ends[j]].numpy())[0])
+                    i = first[j] + success_step - k + 1  # k actions before the demo's success
+                    if i < first[j]:
+                        continue  # the demo is shorter than that
+                    tried += 1
+                    env.reset(seed=0)  # the time limit's counter; the scene is then moved to the demo's state
+                    env.unwrapped.set_state(d.states[i][None])
+                    obs = d.obs[i][None]
+                    for t in range(steps):
+                        if replay:
+                            a = d.actions[min(i + t, ends[j] - 1)][None]
+                        else:
+                            with torch.no_grad():
+                                a = policy.act(obs)
+                        obs, _, _, _, info = env.step(a)
+                        obs = torch.as_tensor(obs).float()
+                        if bool(torch.as_tensor(info["success"]).reshape(-1)[0]):
+                            ok += 1
+                            taken.append(t + 1)
+                            break
+                rows.append({"steps_before_success": k, "demos": tried, "succeeded": ok, "steps_taken": taken})
     finally:
-        torch.set_num_threads(threads)
         env.close()
     return {"task": cfg["task"], "checkpoint": str(ckpt), "actor": "demo actions" if replay else "mean action",
             "steps": steps, "rows": rows, "fit": fit, "transitions": len(d)}

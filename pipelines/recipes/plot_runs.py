@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
             key = progress_key(curves[name])
             [(int(r[key]), float(r["success_rate"])) for r in curves[name]]
         except (KeyError, TypeError, ValueError, csv.Error) as e:  # TypeError: a short (half-written) row
-            print(f"plot_runs: error: {run / 'metrics.csv'}: not a dapg or bc metrics file ({type(e).__name__}: {e})",
+            print(f"plot_runs: error: {run / 'metrics.csv'}: not an rl or bc metrics file ({type(e).__name__}: {e})",
                   file=sys.stderr)
             return 1
         try:
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
             pass
     kinds = {progress_key(c) for c in curves.values() if c}
     if len(kinds) > 1:
-        print("plot_runs: error: dapg runs (env steps) and bc runs (epochs) cannot share a plot", file=sys.stderr)
+        print("plot_runs: error: rl runs (env steps) and bc runs (epochs) cannot share a plot", file=sys.stderr)
         return 1
     print_summary([summary(n, c, a.target) for n, c in curves.items()], a.target, kinds.pop() if kinds else "env_steps")
     title = a.title or ", ".join(sorted(t for t in tasks if isinstance(t, str))) or ", ".join(labels)

@@ -6,7 +6,7 @@
   `dpr-data build-scannet` defaults, exactly as `make demo` does (an existing WORK/scannet is reused).
 - maniskill-sample: the ManiSkill 2 PickCube-v0 fixture converted with `dpr-data convert-demos` defaults.
 Each card is written next to its build (so the build can be published) and copied with its samples.png
-to DEST/<name>/. The cards show paths as the manifests record them (absolute); reruns give the same bytes.
+to DEST/<name>/. The cards show paths as the manifests record them (absolute); reruns give the same card text and preview pixels.
 """
 
 from __future__ import annotations

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -78,3 +79,11 @@ def test_resume_mismatch_compares_places_and_keeps_refusing_another_folder(tmp_p
                            paths=("data",)) == []
     assert resume_mismatch(saved, {**saved, "data": "e"}, paths=("data",)) == [f"--data e (the run has {tmp_path / 'd'})"]
     assert resume_mismatch(saved, {**saved, "lr": 0.2}) == ["--lr 0.2 (the run has 0.1)"]
+
+
+def test_an_evaluation_names_a_runs_checkpoint_relative_to_the_run():
+    from dpr_models.checkpoint import shown_checkpoint
+
+    assert shown_checkpoint(Path("/data/runs/r1/checkpoints/000130")) == "checkpoints/000130"
+    assert shown_checkpoint(Path("experts/PickCube-v1/checkpoints/best")) == "checkpoints/best"
+    assert shown_checkpoint(Path("/data/loose-checkpoint")) == "/data/loose-checkpoint"  # in no run folder

@@ -108,7 +108,9 @@ def test_run_gradcam_writes_the_grids_and_their_record(shards, encoder_file, tmp
     # same seed, same frames: the same pictures, pixel for pixel
     again = run_gradcam(GradcamConfig(**{**vars(cfg), "out": tmp_path / "gc2"}))
     assert [p.name for p in again] == [p.name for p in pngs]
-    assert all(np.array_equal(cv2.imread(str(a)), cv2.imread(str(b))) for a, b in zip(again, pngs))
+    for a, b in zip(again, pngs):
+        first, second = cv2.imread(str(a)), cv2.imread(str(b))
+        assert first is not None and second is not None and np.array_equal(first, second), a.name
 
 
 def test_the_depth_panel_shows_the_stored_depth(shards, encoder_file, tmp_path):

@@ -55,7 +55,7 @@ def test_a_folder_that_is_not_a_run_and_a_foreign_csv_are_one_line(tmp_path):
     (tmp_path / "other" / "metrics.csv").write_text("step,loss\n1,0.5\n")
     r = plot(tmp_path / "other", "--out", tmp_path / "c.png")
     assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    assert "other/metrics.csv: not a dapg or bc metrics file" in r.stderr and not (tmp_path / "c.png").exists()
+    assert "other/metrics.csv: not an rl or bc metrics file" in r.stderr and not (tmp_path / "c.png").exists()
     if (EXPERT / "metrics.csv").is_file():
         shutil.copytree(EXPERT, tmp_path / "e", ignore=shutil.ignore_patterns("checkpoints", "dataset"))
         r = plot(tmp_path / "e", "--label", "a", "b")
@@ -70,7 +70,7 @@ def test_a_folder_that_is_not_a_run_and_a_foreign_csv_are_one_line(tmp_path):
         with open(tmp_path / "e" / "metrics.csv", "a") as f:  # a whole row that is not numbers
             f.write("0,0,0,0,0,0,0.5\nx,y,z,0,0,0,0.5\n")
         r = plot(tmp_path / "e", "--out", tmp_path / "c.png")
-        assert r.returncode == 1 and "e/metrics.csv: not a dapg or bc metrics file" in r.stderr, r.stderr
+        assert r.returncode == 1 and "e/metrics.csv: not an rl or bc metrics file" in r.stderr, r.stderr
 
 
 BC_ROWS = """epoch,step,train_loss,val_loss,lr,samples_per_s,success_rate,success_at_end,mean_return,seconds

@@ -99,8 +99,8 @@ def test_collection_with_a_dapg_expert_records_attempts_and_bad_runs_are_one_lin
     shutil.copytree(dapg_run, foreign, symlinks=True)
     cfg = (foreign / "checkpoints" / "best").resolve() / "config.json"
     cfg.write_text(json.dumps({**json.loads(cfg.read_text()), "algo": "ddpg"}))
-    for expert, msg in ((f"dapg:{broken}", "not a dapg checkpoint"), (f"dapg:{tmp_path / 'none'}", "no dapg checkpoint"),
-                        (f"rl:{tmp_path / 'none'}", "no dapg checkpoint"),
+    for expert, msg in ((f"dapg:{broken}", "not an rl checkpoint"), (f"dapg:{tmp_path / 'none'}", "no rl checkpoint"),
+                        (f"rl:{tmp_path / 'none'}", "no rl checkpoint"),
                         (f"rl:{foreign}", f"{cfg}: algo 'ddpg' is not one of dapg, ppo, rlpd, sac")):
         assert dpr_data(["collect-demos", "--task", "PickCube-v1", "--out", str(tmp_path / "o2"), "--expert", expert,
                          "--no-progress"]) != 0

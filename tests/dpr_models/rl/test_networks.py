@@ -47,7 +47,7 @@ def test_a_checkpoint_loads_with_its_activation_and_an_old_one_with_the_default(
         assert same == (want is nn.ReLU)  # the same weights through other layers act otherwise
     (tmp_path / "new" / "config.json").write_text(json.dumps({"obs_dim": 10, "act_dim": 3, "hidden": 16,
                                                               "squash": False, "activation": "gelu"}))
-    with pytest.raises(ValueError, match="not a dapg checkpoint .*activation 'gelu': choose one of tanh, relu"):
+    with pytest.raises(ValueError, match="not an rl checkpoint .*activation 'gelu': choose one of tanh, relu"):
         load_state_policy(tmp_path / "new")
 
 

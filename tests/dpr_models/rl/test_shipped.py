@@ -86,12 +86,12 @@ COLLECTED = [pytest.param(p, marks=() if p.name == "PickCube-v1" else pytest.mar
 def test_collect_with_the_shipped_expert_keeps_successful_trajectories(expert, tmp_path):
     from dpr_data.loaders import demo_trajectories
     from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
-    family = "rl"  # whichever algorithm made it: its config.json says
+    expert_name = f"rl:{expert}"  # whichever algorithm made it: its config.json says
     horizon = json.loads((expert / "config.json").read_text())["max_episode_steps"]  # the expert's own
-    m = collect_demos(CollectDemosConfig(task=expert.name, out=tmp_path, expert=f"{family}:{expert}", num_trajectories=3,
+    m = collect_demos(CollectDemosConfig(task=expert.name, out=tmp_path, expert=expert_name, num_trajectories=3,
                                          image_size=32, max_episode_steps=horizon, progress=False))
     extra = m.model_extra
-    assert extra["trajectories"] == 3 and extra["expert"] == f"{family}:{expert}" and extra["attempts"] >= 3
+    assert extra["trajectories"] == 3 and extra["expert"] == expert_name and extra["attempts"] >= 3
     assert extra["success_rate"] == 3 / extra["attempts"]
     demos = demo_trajectories(tmp_path / expert.name, "train")
     assert demos.control_mode == "pd_ee_delta_pose" and all(t.success for t in demos.trajectories)
