@@ -40,18 +40,38 @@ class ShortShard(EOFError):
 
 
 def one_thread_workers(dataloader_kwargs: dict) -> dict:
-    """DataLoader arguments with a worker_init_fn that keeps OpenCV to one thread in each worker (torch already
-    does so for itself): workers are the parallelism, and OpenCV's own threads on small images only contend with
-    them. A worker_init_fn of the caller's still runs, after."""
-    return {**dataloader_kwargs, "worker_init_fn": partial(_one_thread, dataloader_kwargs.get("worker_init_fn"))}
+    """DataLoader arguments with a worker_init_fn that sets up each worker for making batches: OpenCV on one
+    thread (torch already is): workers are the parallelism, and OpenCV's own threads on small images only contend
+    with them; and the batches' memory kept for the next batch (reuse_freed_memory). A worker_init_fn of the
+    caller's still runs, after."""
+    return {**dataloader_kwargs, "worker_init_fn": partial(_worker_init, dataloader_kwargs.get("worker_init_fn"))}
 
 
-def _one_thread(then, worker_id: int) -> None:
+def _worker_init(then, worker_id: int) -> None:
     import cv2
 
     cv2.setNumThreads(1)
+    reuse_freed_memory()
     if then is not None:
         then(worker_id)
+
+
+def reuse_freed_memory(threshold: int = 1 << 30) -> bool:
+    """Keep this process's freed memory for its next allocations (glibc's malloc; False elsewhere, a no-op): an
+    allocation under `threshold` bytes comes from the heap rather than a fresh mmap, and freed memory stays there.
+    A batch of float32 views (77 MB at 224 px, 64 samples) otherwise comes from pages mapped and zeroed anew for
+    every batch and returned after it: with 2 workers at 224 px the stream made 18-25% more samples/s so. For the
+    loader's worker processes, which make batch after batch of one size."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (macOS, musl)
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # <malloc.h>
+    return bool(mallopt(M_MMAP_THRESHOLD, threshold)) and bool(mallopt(M_TRIM_THRESHOLD, threshold))
 
 
 def iter_span(root: ShardRoot, span: ShardSpan) -> Iterator[tuple[str, dict[str, bytes]]]:

@@ -514,6 +514,44 @@ def test_a_crop_smaller_than_its_view_is_jittered_and_blurred_at_its_own_size_wi
     assert np.mean(errs) < 0.5 and max(errs) < 1.5, (np.mean(errs), max(errs))
 
 
+def _freshly_mapped_pages(size: int = 80 << 20) -> int:
+    """Minor page faults of allocating and filling `size` bytes again after freeing them (0: the memory was reused)."""
+    import resource
+
+    a = np.ones(size, np.uint8)
+    del a
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    a = np.ones(size, np.uint8)
+    del a
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
+
+
+def _report_worker(path, worker_id):
+    import json
+
+    path.write_text(json.dumps({"cv2_threads": cv2.getNumThreads(), "faults": _freshly_mapped_pages()}))
+
+
+def test_loader_workers_run_opencv_on_one_thread_and_reuse_a_batchs_memory(shards, tmp_path):
+    """Each worker: OpenCV on one thread, and a batch-sized allocation after a free served from the memory freed
+    (glibc; the stream made 18-25% more float32 batches at 224 px with 2 workers so), before the caller's own
+    worker_init_fn, which still runs; this process's allocator is left as it was."""
+    import functools
+    import json
+    import platform
+
+    report = tmp_path / "worker.json"
+    loader = pretrain_loader(shards, "train", batch_size=2, resolution=32, num_workers=1,
+                             worker_init_fn=functools.partial(_report_worker, report))
+    next(iter(loader))
+    seen = json.loads(report.read_text())
+    assert seen["cv2_threads"] == 1
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("not glibc: the allocator is left as it is")
+    assert seen["faults"] <= 10, seen  # 80 MB is 20480 pages (40 huge pages) faulted in when mapped anew
+    assert _freshly_mapped_pages() > 10  # the test process (no worker_init_fn): fresh pages, as before
+
+
 def test_the_loaders_normalised_batch_is_each_views_own_normalisation(shards):
     """normalize=True writes float32 in collate: the same values, bit for bit, as normalising each uint8 view."""
     from dpr_data.loaders.pretrain import MEAN, STD
