@@ -59,12 +59,14 @@ def run_folder(checkpoint: Path) -> Path:
     return checkpoint.parent.parent if checkpoint.parent.name == "checkpoints" else checkpoint
 
 
-def shown_checkpoint(checkpoint: Path) -> str:
-    """A checkpoint as an evaluation records it: RUN/checkpoints/NAME as `checkpoints/NAME` (so the record names no
-    machine's folders and stays true when the run moves or ships), any other folder as given."""
+def shown_checkpoint(checkpoint: Path, record: Path | None = None) -> str:
+    """A checkpoint as an evaluation records it: RUN/checkpoints/NAME as `checkpoints/NAME` when the record is
+    written inside RUN (None: it is, as a training's evaluations are), so it names no machine's folders and stays
+    true when the run moves or ships; as given otherwise (a record elsewhere must say which run)."""
     checkpoint = Path(checkpoint)
     run = run_folder(checkpoint)
-    return str(checkpoint.relative_to(run)) if run != checkpoint else str(checkpoint)
+    inside = record is None or Path(record).absolute().is_relative_to(run.absolute())
+    return str(checkpoint.relative_to(run)) if run != checkpoint and inside else str(checkpoint)
 
 
 RUN_KINDS = {"pretrain": "a dpr-train pretrain run", "bc": "a dpr-train bc run", "rl": "a dpr-train rl run"}

@@ -76,7 +76,7 @@ def run(cmd) -> int:
         return 0
     if isinstance(cmd, EvalConfig):
         from .bc.evaluate import dataset_of, evaluate_checkpoint, resolve_checkpoint
-        from .checkpoint import run_folder
+        from .checkpoint import run_folder, shown_checkpoint
 
         ckpt = resolve_checkpoint(Path(cmd.policy), cmd.checkpoint)
         run_dir = run_folder(ckpt)
@@ -85,6 +85,7 @@ def run(cmd) -> int:
         res = evaluate_checkpoint(ckpt, demos, cmd.evaluation, cmd.device,
                                   video_dir=out.parent / "videos" if cmd.evaluation.save_videos else None,
                                   progress=cmd.progress)
+        res["checkpoint"] = shown_checkpoint(ckpt, out)
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(res, indent=1))
         at_end = ("episodes ended at their first success: success_once is all there is"

@@ -57,21 +57,23 @@ def _worker_init(then, worker_id: int) -> None:
 
 
 def reuse_freed_memory(threshold: int = 1 << 30) -> bool:
-    """Keep this process's freed memory for its next allocations (glibc's malloc; False elsewhere, a no-op): an
-    allocation under `threshold` bytes comes from the heap rather than a fresh mmap, and freed memory stays there.
-    A batch of float32 views (77 MB at 224 px, 64 samples) otherwise comes from pages mapped and zeroed anew for
-    every batch and returned after it: with 2 workers at 224 px the stream made 18-25% more samples/s so. For the
-    loader's worker processes, which make batch after batch of one size."""
+    """Keep this process's freed memory for its next allocations: an allocation under `threshold` bytes comes
+    from the heap rather than a fresh mmap, and freed memory stays there. A batch of float32 views (77 MB at 224
+    px, 64 samples) otherwise comes from pages mapped and zeroed anew for every batch and returned after it: with
+    2 workers at 224 px the stream made 18-26% more samples/s so. For the loader's worker processes, which make
+    batch after batch of one size. glibc 2.35 or later (earlier ones refuse a threshold over 32 MB); False, and
+    nothing changed, where the allocator is another or refuses it."""
     import ctypes
-    import ctypes.util
 
     try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # not glibc (macOS, musl)
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # no mallopt: not glibc (macOS, musl, Windows)
         return False
     M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # <malloc.h>
-    return bool(mallopt(M_MMAP_THRESHOLD, threshold)) and bool(mallopt(M_TRIM_THRESHOLD, threshold))
+    if not mallopt(M_MMAP_THRESHOLD, threshold):
+        return False
+    mallopt(M_TRIM_THRESHOLD, threshold)
+    return True
 
 
 def iter_span(root: ShardRoot, span: ShardSpan) -> Iterator[tuple[str, dict[str, bytes]]]:

@@ -36,6 +36,7 @@ from .manifest import (
     parse_manifest,
     read_manifest,
     refuse_other_build,
+    same_build,
     write_json_atomic,
 )
 from .verify import sha256_file
@@ -93,7 +94,7 @@ class RemoteOutput:
         with self._errors("cannot write (a probe object)"):
             self.fs.pipe_file(f"{self.root}/{PROBE}", b"")
             self.fs.rm_file(f"{self.root}/{PROBE}")
-        if old is not None and (old.kind, old.config) != (kind, config):  # --overwrite: this build may replace it
+        if old is not None and not same_build(old, kind, config):  # --overwrite: this build may replace it
             ledger["replace"] = _manifest_id(old)
             self._record(ledger)
         if self.work.exists():  # the local copy of another build for this URL (or a half-removed one): only a cache
@@ -101,7 +102,7 @@ class RemoteOutput:
                 local = read_manifest(self.work)
             except ShardError:
                 local = None
-            if local is None or (local.kind, local.config) != (kind, config):
+            if not same_build(local, kind, config):
                 shutil.rmtree(self.work)
 
     def _ledger(self) -> dict:
@@ -135,7 +136,7 @@ class RemoteOutput:
         sha = {f: expected.get(f) or sha256_file(self.work / f) for f in files}
         ledger = self._ledger()
         old = self.remote_manifest()
-        if old is not None and (old.kind, old.config) != (m.kind, m.config) and _manifest_id(old) != ledger["replace"]:
+        if old is not None and not same_build(old, m.kind, m.config) and _manifest_id(old) != ledger["replace"]:
             raise OutputError(f"{self.url}: now holds another build (written since this build began); pass "
                               f"--overwrite to replace it")
         # what an earlier publish here put in place and this build lacks: to remove before the manifest lands

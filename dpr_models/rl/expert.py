@@ -112,9 +112,9 @@ def evaluate_run(cmd) -> tuple[dict, Path]:
             res = run_eval(policy.to(device), envs, seeds, device, horizon, cmd.progress, desc=f"eval {cfg['task']}")
     finally:
         envs.close()
-    res.update(task=cfg["task"], checkpoint=shown_checkpoint(ckpt), iteration=cfg.get("iteration"), algo=cfg["algo"],
-               eval_seed=opts.eval_seed, sim_backend=opts.sim_backend, workers=opts.workers)
     out = Path(cmd.out) if cmd.out else run_dir / f"eval-{ckpt.name}.json"
+    res.update(task=cfg["task"], checkpoint=shown_checkpoint(ckpt, out), iteration=cfg.get("iteration"), algo=cfg["algo"],
+               eval_seed=opts.eval_seed, sim_backend=opts.sim_backend, workers=opts.workers)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1))
     return res, out

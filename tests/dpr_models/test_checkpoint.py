@@ -87,3 +87,6 @@ def test_an_evaluation_names_a_runs_checkpoint_relative_to_the_run():
     assert shown_checkpoint(Path("/data/runs/r1/checkpoints/000130")) == "checkpoints/000130"
     assert shown_checkpoint(Path("experts/PickCube-v1/checkpoints/best")) == "checkpoints/best"
     assert shown_checkpoint(Path("/data/loose-checkpoint")) == "/data/loose-checkpoint"  # in no run folder
+    run = Path("/data/runs/r1/checkpoints/000130")
+    assert shown_checkpoint(run, Path("/data/runs/r1/eval-heldout.json")) == "checkpoints/000130"  # beside the run
+    assert shown_checkpoint(run, Path("/data/results/r1.json")) == str(run)  # elsewhere: which run it was

@@ -28,3 +28,25 @@ def test_an_rl_expert_named_by_an_earlier_prefix_is_the_same_build():
                                           r"'rl:experts/PickCube-v1'\); pass --overwrite"):
         refuse_other_build("OUT", demos("dapg:experts/StackCube-v1"), "maniskill-demos", rl)
     assert config_diff(demos("dapg:a", seed=1).config, demos("rl:a", seed=2).config) == "seed: 1 -> 2"
+
+
+def test_an_output_on_a_store_built_with_an_earlier_prefix_resumes_and_is_not_replaced(tmp_path, monkeypatch):
+    """The same on a store (memory://): its build and the local work copy made under dapg:RUN are kept for a rerun
+    under rl:RUN (no replacing the store's build, no throwing the work copy away); other options still refuse."""
+    import fsspec
+
+    from dpr_data.shards.manifest import MANIFEST_NAME, write_manifest
+    from dpr_data.shards.remote import RemoteOutput
+
+    monkeypatch.setenv("DPR_WORK_DIR", str(tmp_path / "work"))
+    url = "memory://dpr-test-aliases/demos"
+    old = demos("dapg:experts/PickCube-v1")
+    remote = RemoteOutput(url)
+    remote.work.mkdir(parents=True)
+    write_manifest(remote.work, old)  # the local copy of the build
+    fsspec.filesystem("memory").pipe_file(f"/dpr-test-aliases/demos/{MANIFEST_NAME}",
+                                          (remote.work / MANIFEST_NAME).read_bytes())  # and the store's
+    remote.preflight("maniskill-demos", demos("rl:experts/PickCube-v1").config, overwrite=False)
+    assert (remote.work / MANIFEST_NAME).exists() and not remote._ledger().get("replace")
+    with pytest.raises(OutputError, match="built with other options"):
+        remote.preflight("maniskill-demos", demos("rl:experts/StackCube-v1").config, overwrite=False)
