@@ -8,6 +8,7 @@ import shutil
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -54,7 +55,7 @@ SAMPLE_FRAMES = 22  # frame 20 has lost tracking (see dpr_data/scannet/sample.py
 # Ray, no S3 server, no whole pipeline); `make test` all but `slow`. A test is put in a tier by the fixtures it
 # uses (their whole closure) or by its module (SIM_MODULES: modules that make envs themselves); under
 # DPR_TEST_TIER=fast, importing the simulator or Ray in this process fails the test, so a missing mark shows.
-SIM_FIXTURES = {"ms3_demos", "ms2_demos", "ms3_plan_demos", "pickcube", "dart_pickcube"}
+SIM_FIXTURES = {"ms3_demos", "ms3_demos_64", "ms2_demos", "ms3_plan_demos", "pickcube", "dart_pickcube"}
 RENDER_FIXTURES = {"pickcube", "ms3_plan_demos", "dart_pickcube"}  # they render cameras (the others convert recorded pixels)
 LOCAL_FIXTURES = {  # module-local fixtures that convert or collect demos: {module: {fixture: tiers}}
     "tests/dpr_data/loaders/test_short_shards.py": {"demos": ("sim",)},
@@ -100,19 +101,27 @@ def tiers_of(item) -> set[str]:
     return tiers
 
 
+# Session fixtures whose build takes a minute or more, with the file that builds them: their users elsewhere run on
+# that file's worker, after the build, rather than idle on another worker until it is done (built_once's lock)
+HOMES = {"pickcube": "tests/dpr_data/maniskill/test_collect.py"}
+
+
 @pytest.hookimpl(tryfirst=True)  # before xdist's own hook reads the groups (xdist < 3.9 reads them there)
 def pytest_collection_modifyitems(config, items):
     """Each test gets its tiers' markers. Under pytest-xdist (`make test`: --dist loadgroup) each file's tests run
     on one worker, as --dist loadfile would place them, so its module fixtures are built once; the files that use
-    the session's local Ray share one worker, so no two Rays start at once on the machine."""
+    the session's local Ray share one worker, so no two Rays start at once on the machine; the users of a fixture
+    in HOMES run with the file that builds it."""
     for item in items:
         for tier in sorted(tiers_of(item)):
             item.add_marker(getattr(pytest.mark, tier))
     if not config.pluginmanager.hasplugin("xdist"):
         return
     for item in items:
-        group = "ray" if "ray_local" in item.fixturenames else item.nodeid.split("::")[0]
+        home = next((f for name, f in HOMES.items() if name in item.fixturenames), None)
+        group = "ray" if "ray_local" in item.fixturenames else home or item.nodeid.split("::")[0]
         item.add_marker(pytest.mark.xdist_group(group))
+
 
 
 def free_port() -> str:
@@ -221,6 +230,34 @@ def ms3_plan_demos(tmp_path_factory) -> Path:
 def ms3_demos(tmp_path_factory) -> Path:
     """ManiSkill 3's PickCube-v1 replay file converted (read-only: copy it to damage it)."""
     return _converted(MS3_FILE, tmp_path_factory, "ms3-demos", "PickCube-v1")
+
+
+@pytest.fixture(scope="session")
+def ms3_demos_64(tmp_path_factory) -> Path:
+    """ManiSkill 3's PickCube-v1 replay file with its camera's images area-resized from 128 to 64 px (its
+    intrinsics scaled with them), converted (read-only): for the BC tests, where the pixels are not the point and
+    a training epoch at 64 px costs a quarter of one at 128 px."""
+    if not MS3_FILE.exists():
+        pytest.skip(f"fixture missing: {MS3_FILE}")
+
+    def build(d: Path) -> None:
+        import cv2
+        import h5py
+
+        shutil.copy(MS3_FILE.with_suffix(".json"), d)
+        with h5py.File(MS3_FILE, "r") as src, h5py.File(d / MS3_FILE.name, "w") as dst:
+            for name in src:
+                src.copy(src[name], dst, name=name)
+            for traj in dst.values():
+                for cam in traj["obs/sensor_data"]:
+                    rgb = traj[f"obs/sensor_data/{cam}/rgb"]
+                    small = np.stack([cv2.resize(f, (64, 64), interpolation=cv2.INTER_AREA) for f in rgb[()]])
+                    del traj[f"obs/sensor_data/{cam}/rgb"]
+                    traj.create_dataset(f"obs/sensor_data/{cam}/rgb", data=small, compression="gzip")
+                    traj[f"obs/sensor_param/{cam}/intrinsic_cv"][:, :2] *= 0.5
+
+    folder = built_once(tmp_path_factory, "ms3-file-64", build)
+    return _converted(folder / MS3_FILE.name, tmp_path_factory, "ms3-demos-64", "PickCube-v1")
 
 
 @pytest.fixture(scope="session")

@@ -1,4 +1,5 @@
-"""pipelines/recipes/paper_table.py end to end on demos converted from ManiSkill's own file (scratch: no ScanNet)."""
+"""pipelines/recipes/paper_table.py end to end on demos converted from ManiSkill's own file (its images at 64 px;
+scratch: no ScanNet)."""
 
 from __future__ import annotations
 
@@ -7,10 +8,10 @@ import csv
 from tests.conftest import script
 
 
-def test_grid_runs_tabulates_plots_and_resumes(ms3_demos, tmp_path, capsys):
+def test_grid_runs_tabulates_plots_and_resumes(ms3_demos_64, tmp_path, capsys):
     GridConfig, main = (getattr(script("pipelines/recipes/paper_table.py"), n) for n in ("GridConfig", "main"))
 
-    cfg = GridConfig(out=tmp_path / "grid", methods=("scratch", "supervised"), demos=ms3_demos.parent,
+    cfg = GridConfig(out=tmp_path / "grid", methods=("scratch", "supervised"), demos=ms3_demos_64.parent,
                      bc_args="--epochs 2 --eval-every 1 --episodes 1 --max-episode-steps 3 --no-progress --save-videos 0")
     assert main(cfg) == 0
     out = capsys.readouterr().out

@@ -178,7 +178,7 @@ def test_soft_body_layouts_convert(task, target, groups, tmp_path):
         np.testing.assert_allclose(decode_member("npy", s["proprio.npy"])[sl], np.ravel(want)[:k] - tcp[:k], rtol=1e-6)
 
 
-def test_bad_input_never_touches_the_output(tmp_path):
+def test_bad_input_never_touches_the_output(tmp_path, capsys):
     out = tmp_path / "out"
     convert(MS3, out)
     before = {p: p.read_bytes() for p in (out / "PickCube-v1").rglob("*") if p.is_file()}
@@ -190,12 +190,19 @@ def test_bad_input_never_touches_the_output(tmp_path):
         a[3, 0] = np.nan
         del f["traj_1/actions"]
         f["traj_1/actions"] = a
-    # over good output without and with --overwrite, and into a new folder: the bad data is refused first
-    for target, flags in ((out, []), (out, ["--overwrite"]), (tmp_path / "fresh", ["--overwrite"])):
-        r = subprocess.run([sys.executable, "-m", "dpr_data.cli", "convert-demos", str(p), "--out", str(target),
-                            "--no-progress", *flags], capture_output=True, text=True)
-        line = r.stderr.strip().splitlines()[-1]
-        assert r.returncode == 1 and "Traceback" not in r.stderr and line.startswith("dpr-data: error: ")
+    # over good output without and with --overwrite, and into a new folder: the bad data is refused first (the
+    # first as users run the command, the others through the same entry point in this process)
+    from dpr_data.cli import main
+
+    for i, (target, flags) in enumerate(((out, []), (out, ["--overwrite"]), (tmp_path / "fresh", ["--overwrite"]))):
+        args = ["convert-demos", str(p), "--out", str(target), "--no-progress", *flags]
+        if i == 0:
+            r = subprocess.run([sys.executable, "-m", "dpr_data.cli", *args], capture_output=True, text=True)
+            rc, err = r.returncode, r.stderr
+        else:
+            rc, err = main(args), capsys.readouterr().err
+        line = err.strip().splitlines()[-1]
+        assert rc == 1 and "Traceback" not in err and line.startswith("dpr-data: error: ")
         assert "traj_1: action at step 3 is not finite" in line
     assert {p: p.read_bytes() for p in (out / "PickCube-v1").rglob("*") if p.is_file()} == before
     assert not (tmp_path / "fresh").exists()

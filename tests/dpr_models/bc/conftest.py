@@ -1,4 +1,5 @@
-"""A demos task converted from ManiSkill's own file and a short BC run on it, shared by the bc tests."""
+"""A demos task converted from ManiSkill's own file (its images at 64 px) and a short BC run on it, shared by the bc
+tests."""
 
 from __future__ import annotations
 
@@ -9,12 +10,14 @@ import pytest
 from dpr_models.cli import main
 from tests.conftest import built_once
 
+SIZE = 64  # the side of the demos' images (and so of the eval envs' cameras)
 FAST = ["--epochs", "2", "--batch-size", "32", "--num-workers", "0", "--no-progress", "--device", "cpu"]
 
 
 @pytest.fixture(scope="session")
-def demos(ms3_demos) -> Path:
-    return ms3_demos
+def demos(ms3_demos_64) -> Path:
+    """ManiSkill's own PickCube-v1 demos, one camera at SIZE px: what the bc tests train on."""
+    return ms3_demos_64
 
 
 @pytest.fixture(scope="session")

@@ -47,7 +47,7 @@ def test_eval_uses_real_episodes_on_seeds_disjoint_from_the_demos_and_any_worker
     import imageio.v3 as iio
 
     frames = iio.imread(one["videos"][0], index=None)
-    assert frames.shape[0] == 6 and frames.shape[1:3] == (128, 128)  # one camera, 128 px, one frame per step
+    assert frames.shape[0] == 6 and frames.shape[1:3] == (64, 64)  # one camera, the demos' 64 px, one frame per step
 
 
 def test_cli_eval_writes_eval_json(run, tmp_path):

@@ -78,7 +78,7 @@ def test_a_reshipped_run_keeps_the_folders_recipe_and_names_no_machine_paths(dap
         assert (expert.task, expert.algo) == ("PickCube-v1", "dapg") and expert.success_rate is not None
 
 
-# PickCube's expert in make test; the others (weaker and slower: more rendered attempts, longer ones) in make test-slow
+# PickCube's expert in make test; the others (weaker and slower: more attempts, longer ones) in make test-slow
 COLLECTED = [pytest.param(p, marks=() if p.name == "PickCube-v1" else pytest.mark.slow, id=p.name) for p in SHIPPED]
 
 
@@ -88,8 +88,10 @@ def test_collect_with_the_shipped_expert_keeps_successful_trajectories(expert, t
     from dpr_data.maniskill.collect import CollectDemosConfig, collect_demos
     expert_name = f"rl:{expert}"  # whichever algorithm made it: its config.json says
     horizon = json.loads((expert / "config.json").read_text())["max_episode_steps"]  # the expert's own
+    # state-only: the same physics as with cameras (tests/dpr_data/maniskill/test_collect.py); an rl expert in a
+    # rendering collection: tests/dpr_models/rl/test_expert.py and `make demo`
     m = collect_demos(CollectDemosConfig(task=expert.name, out=tmp_path, expert=expert_name, num_trajectories=3,
-                                         image_size=32, max_episode_steps=horizon, progress=False))
+                                         cameras=False, max_episode_steps=horizon, progress=False))
     extra = m.model_extra
     assert extra["trajectories"] == 3 and extra["expert"] == expert_name and extra["attempts"] >= 3
     assert extra["success_rate"] == 3 / extra["attempts"]
