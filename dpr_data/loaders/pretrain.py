@@ -35,7 +35,7 @@ import torch
 
 from ..shards.decode import DecodeError, decode_jpeg, decode_member, frame_members
 from .cells import feature_cells, window_corners
-from .stream import ShardLoader
+from .stream import BatchBuffers, ShardLoader
 
 MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -461,11 +461,13 @@ class PretrainTransform:
         self.on_device, self.normalize = augment == "device", normalize
         self.views = tuple(replace(v, color=color) for v in (VIEW1, VIEW2))
         self.stage = stages if stages is not None else _untimed
+        self.batches = BatchBuffers()  # the batches' arrays, reused once the caller lets go of them
 
     def collate(self, samples: list[dict]) -> dict:
         """The loader's collate for this transform: views ImageNet-normalised to float32 as the batch is stacked
-        (normalize=True, augment="loader"), else stacked as they are."""
-        return collate(samples, self.normalize and self.augment == "loader")
+        (normalize=True, augment="loader"), else stacked as they are; into arrays reused once the caller has let
+        go of the batch they made (stream.BatchBuffers)."""
+        return collate(samples, self.normalize and self.augment == "loader", self.batches)
 
     def _encoded(self, key: str, jpeg: bytes, raw: np.ndarray, unit: float, draws: list[ViewDraw]) -> dict:
         """augment="device-decode": the JPEG stays encoded; boxes, flips and parameters were drawn as in the other
@@ -503,15 +505,18 @@ class PretrainTransform:
                 **{f"{k}2": v for k, v in v2.items()}}
 
 
-def collate(samples: list[dict], normalize: bool = False) -> dict:
+def collate(samples: list[dict], normalize: bool = False, buffers: BatchBuffers | None = None) -> dict:
     """Stack a batch. normalize: the uint8 views become float32, ImageNet-normalised, written once into the batch
     (a lookup table per colour plane) rather than made per sample and copied again: at 224 px the float32 views are
-    1.2 MB a sample, and memory traffic, not arithmetic, is what normalising costs."""
+    1.2 MB a sample, and memory traffic, not arithmetic, is what normalising costs. `buffers`: the batch's arrays
+    come from (and return to) this pool."""
     views = ("view1", "view2") if normalize else ()
-    out = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]
+    stack = buffers.stack if buffers is not None else np.stack
+    out = {k: torch.from_numpy(stack([s[k] for s in samples])) for k in samples[0]
            if k not in ("key", "jpeg", *views)}
     for k in views:
-        x = np.empty((len(samples), *samples[0][k].shape), np.float32)
+        shape = (len(samples), *samples[0][k].shape)
+        x = buffers.empty(shape, np.float32) if buffers is not None else np.empty(shape, np.float32)
         for i, s in enumerate(samples):
             for ch in range(x.shape[1]):
                 cv2.LUT(s[k][ch], _NORMALISED[ch], dst=x[i, ch])

@@ -11,7 +11,9 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import sys
 import tarfile
+import threading
 from functools import partial
 from typing import Any, Callable, Iterator, Literal
 
@@ -74,6 +76,48 @@ def reuse_freed_memory(threshold: int = 1 << 30) -> bool:
         return False
     mallopt(M_TRIM_THRESHOLD, threshold)
     return True
+
+
+class BatchBuffers:
+    """Batch arrays handed out again once nothing else refers to them: a loop that lets go of each batch gets the
+    same few arrays back, rather than a fresh allocation per batch (at 224 px a batch of float32 views is 77 MB,
+    whose pages the kernel maps and zeroes anew each time; one core made 0.74x of the decode floor so, 0.82-0.85x
+    with these). An array is reused only while this pool holds its one reference: a batch the caller still holds,
+    any view of it or tensor on it (torch.from_numpy keeps a reference) keeps its array out of use. A loader's
+    worker process copies a batch into shared memory as it sends it, which lets go of the array at once. At most
+    `keep` arrays of each shape and dtype are kept (4: two batches' views, view1 and view2, while the caller holds
+    one batch and the next is made); a copy (pickle) starts empty."""
+
+    def __init__(self, keep: int = 4):
+        self.keep = keep
+        self._arrays: dict[tuple, list[np.ndarray]] = {}
+        self._lock = threading.Lock()
+
+    def __getstate__(self) -> dict:
+        return {"keep": self.keep}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["keep"])
+
+    def empty(self, shape: tuple[int, ...], dtype) -> np.ndarray:
+        """An uninitialised array of `shape` and `dtype` that nobody else holds."""
+        key = (tuple(shape), np.dtype(dtype).str)
+        with self._lock:
+            arrays = self._arrays.setdefault(key, [])
+            for i in range(len(arrays)):
+                # 2: the list's reference and getrefcount's argument. The array leaves through a local, so another
+                # thread that looks before this one's caller has bound it still sees it taken
+                if sys.getrefcount(arrays[i]) == 2:
+                    a = arrays[i]
+                    return a
+            a = np.empty(shape, dtype)
+            if len(arrays) < self.keep:
+                arrays.append(a)
+            return a
+
+    def stack(self, arrays: list[np.ndarray]) -> np.ndarray:
+        """np.stack(arrays) into an array of the pool."""
+        return np.stack(arrays, out=self.empty((len(arrays), *arrays[0].shape), arrays[0].dtype))
 
 
 def iter_span(root: ShardRoot, span: ShardSpan) -> Iterator[tuple[str, dict[str, bytes]]]:

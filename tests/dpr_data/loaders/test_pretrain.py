@@ -572,6 +572,69 @@ def test_the_loaders_normalised_batch_is_each_views_own_normalisation(shards):
         assert torch.equal(a[k], b[k])
 
 
+def test_a_batch_array_is_handed_out_again_only_once_nothing_refers_to_it():
+    import pickle
+    import threading
+
+    from dpr_data.loaders.stream import BatchBuffers
+
+    pool = BatchBuffers(keep=2)  # two kept of each shape and dtype
+    a = pool.empty((4, 3), np.float32)
+    t = torch.from_numpy(a)
+    row = t[1]  # a view of the tensor
+    del a, t
+    b = pool.empty((4, 3), np.float32)
+    assert not np.shares_memory(b, row.numpy())  # held through a view of a tensor on it: not handed out
+    ptr = b.__array_interface__["data"][0]
+    del b
+    assert pool.empty((4, 3), np.float32).__array_interface__["data"][0] == ptr  # dropped: the same memory again
+    del row
+    assert pool.empty((4, 3), np.uint8).dtype == np.uint8 and pool.empty((2, 3), np.float32).shape == (2, 3)
+    held = [pool.empty((8,), np.int64) for _ in range(5)]  # more than `keep` at once: fresh ones past the pool's
+    assert len({h.__array_interface__["data"][0] for h in held}) == 5
+    copy = pickle.loads(pickle.dumps(pool))  # a worker's copy: the same keep, none of this process's arrays
+    assert copy.keep == 2 and not copy._arrays
+    # threads that each hold what they took never share an array
+    got, lock = [], threading.Lock()
+
+    def take():
+        for _ in range(200):
+            x = pool.empty((16,), np.float32)
+            x[:] = threading.get_ident() % 1000
+            with lock:
+                got.append(x)
+
+    threads = [threading.Thread(target=take) for _ in range(4)]
+    [th.start() for th in threads]
+    [th.join() for th in threads]
+    assert len({x.__array_interface__["data"][0] for x in got}) == len(got) == 800
+
+
+def test_batches_kept_by_the_caller_keep_their_values_while_the_loader_goes_on(shards):
+    """The loader reuses a batch's arrays only once the caller lets go: batches kept in a list are each their own,
+    as a loader that allocates every batch anew makes them."""
+    from dpr_data.loaders import pretrain as P
+
+    kw = dict(batch_size=3, resolution=40, seed=1, shuffle=False)
+    for normalize in (True, False):
+        kept = list(pretrain_loader(shards, "train", normalize=normalize, **kw))
+        fresh = P.PretrainTransform(40, normalize=normalize)
+        fresh.batches = None  # np.stack / np.empty for every batch
+        plain = list(P.ShardLoader(shards, "train", fresh, lambda s, f=fresh: P.collate(s, normalize, None),
+                                   batch_size=3, seed=1, shuffle=False, kind="scannet"))
+        assert len(kept) == len(plain) >= 3
+        for a, b in zip(kept, plain):
+            assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a if k != "key")
+        for a, b in zip(kept, kept[1:]):  # no two kept batches on the same memory
+            assert not np.shares_memory(a["view1"].numpy(), b["view1"].numpy())
+        # a loop that drops each batch gets its arrays back: two batches' views serve every batch (the loop variable
+        # holds one batch while the next is made; the last batch may be shorter)
+        seen: dict[tuple, set[int]] = {}
+        for n, b in enumerate(pretrain_loader(shards, "train", normalize=normalize, **kw)):
+            seen.setdefault(tuple(b["view1"].shape), set()).update(b[k].data_ptr() for k in ("view1", "view2"))
+        assert n >= 4 and all(len(ptrs) <= 4 for ptrs in seen.values()), seen
+
+
 def test_color_hsv_draws_the_same_views_and_says_so_in_its_parameters(shards):
     from dpr_data.loaders.augment import PhotometricAugment
 
