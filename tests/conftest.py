@@ -56,7 +56,7 @@ SAMPLE_FRAMES = 22  # frame 20 has lost tracking (see dpr_data/scannet/sample.py
 # uses (their whole closure) or by its module (SIM_MODULES: modules that make envs themselves); under
 # DPR_TEST_TIER=fast, importing the simulator or Ray in this process fails the test, so a missing mark shows.
 SIM_FIXTURES = {"ms3_demos", "ms3_demos_64", "ms2_demos", "ms3_plan_demos", "pickcube", "dart_pickcube"}
-RENDER_FIXTURES = {"pickcube", "ms3_plan_demos", "dart_pickcube"}  # they render cameras (the others convert recorded pixels)
+RENDER_FIXTURES = {"pickcube", "ms3_plan_demos"}  # they render cameras (the others convert recorded pixels or have none)
 LOCAL_FIXTURES = {  # module-local fixtures that convert or collect demos: {module: {fixture: tiers}}
     "tests/dpr_data/loaders/test_short_shards.py": {"demos": ("sim",)},
     "tests/dpr_data/loaders/test_bc.py": {"rgbd_dir": ("sim",)},
@@ -73,13 +73,14 @@ BY_NODE = {  # nodeid prefixes (a module, or one test) whose tests make envs or 
     "tests/dpr_models/bc/test_train.py": ("sim", "render"),
     "tests/dpr_models/bc/test_expert.py": ("sim", "render"),
     "tests/dpr_models/bc/test_shipped.py": ("sim", "render"),
-    "tests/dpr_models/rl/test_expert.py": ("sim",),
+    "tests/dpr_models/rl/test_expert.py": ("sim", "render"),
     "tests/dpr_models/rl/test_networks.py": ("sim",),
     "tests/dpr_models/rl/test_shipped.py": ("sim",),
     "tests/dpr_models/rl/test_train.py": ("sim",),
     "tests/dpr_models/rl/test_demo_start_probe.py": ("sim",),
     "tests/pipelines/test_expert_stages.py": ("sim",),
-    "tests/dpr_data/engines/test_ray.py::test_collect_demos_on_ray_is_byte_identical": ("sim", "render"),
+    "tests/dpr_data/engines/test_ray.py::test_collect_demos_on_ray_is_byte_identical": ("sim",),  # state-only
+    "tests/e2e/test_paper_table.py::test_grid_runs_tabulates_plots_and_resumes": ("render",),  # it evaluates
     "tests/dpr_data/loaders/test_unfinished.py::test_every_loader_names_an_unfinished_build": ("ray",),
     "tests/dpr_data/loaders/test_short_shards.py::test_every_whole_split_reader_refuses_a_cut_shard_by_name": ("ray",),
 }
@@ -101,7 +102,7 @@ def tiers_of(item) -> set[str]:
     return tiers
 
 
-# Session fixtures whose build takes a minute or more, with the file that builds them: their users elsewhere run on
+# Session fixtures whose build takes about a minute, with the file that builds them: their users elsewhere run on
 # that file's worker, after the build, rather than idle on another worker until it is done (built_once's lock)
 HOMES = {"pickcube": "tests/dpr_data/maniskill/test_collect.py"}
 

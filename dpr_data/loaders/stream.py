@@ -78,32 +78,42 @@ def reuse_freed_memory(threshold: int = 1 << 30) -> bool:
     return True
 
 
+_POOL_LOCK = threading.Lock()  # every BatchBuffers' (new in a forked child: one held at the fork stays held there)
+os.register_at_fork(after_in_child=lambda: globals().update(_POOL_LOCK=threading.Lock()))
+
+
 class BatchBuffers:
     """Batch arrays handed out again once nothing else refers to them: a loop that lets go of each batch gets the
     same few arrays back, rather than a fresh allocation per batch (at 224 px a batch of float32 views is 77 MB,
-    whose pages the kernel maps and zeroes anew each time; one core made 0.74x of the decode floor so, 0.82-0.85x
+    whose pages the kernel maps and zeroes anew each time; one core made 0.73x of the decode floor so, 0.83x
     with these). An array is reused only while this pool holds its one reference: a batch the caller still holds,
     any view of it or tensor on it (torch.from_numpy keeps a reference) keeps its array out of use. A loader's
-    worker process copies a batch into shared memory as it sends it, which lets go of the array at once. At most
-    `keep` arrays of each shape and dtype are kept (4: two batches' views, view1 and view2, while the caller holds
-    one batch and the next is made); a copy (pickle) starts empty."""
+    worker process copies a batch into shared memory as it sends it, which lets go of the array at once.
 
-    def __init__(self, keep: int = 4):
-        self.keep = keep
+    What it holds: `keep` arrays of each shape and dtype (4: view1 and view2 of the batch the caller holds and of
+    the next), for the `shapes` shapes asked for last (a resolution switch leaves the old ones behind). Where all
+    of a shape's are held, a new one takes the place of the oldest, which is then the holder's alone: a batch kept
+    for good does not keep its arrays out of the pool's turn. A copy (pickle) starts empty; a forked worker's
+    arrays are the parent's, copy-on-write, as harmless as any."""
+
+    def __init__(self, keep: int = 4, shapes: int = 8):
+        self.keep, self.shapes = keep, shapes
         self._arrays: dict[tuple, list[np.ndarray]] = {}
-        self._lock = threading.Lock()
 
     def __getstate__(self) -> dict:
-        return {"keep": self.keep}
+        return {"keep": self.keep, "shapes": self.shapes}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["keep"])
+        self.__init__(state["keep"], state.get("shapes", 8))
 
     def empty(self, shape: tuple[int, ...], dtype) -> np.ndarray:
         """An uninitialised array of `shape` and `dtype` that nobody else holds."""
         key = (tuple(shape), np.dtype(dtype).str)
-        with self._lock:
-            arrays = self._arrays.setdefault(key, [])
+        with _POOL_LOCK:
+            arrays = self._arrays.pop(key, [])
+            self._arrays[key] = arrays  # the newest shape last
+            while len(self._arrays) > self.shapes:
+                del self._arrays[next(iter(self._arrays))]
             for i in range(len(arrays)):
                 # 2: the list's reference and getrefcount's argument. The array leaves through a local, so another
                 # thread that looks before this one's caller has bound it still sees it taken
@@ -111,8 +121,9 @@ class BatchBuffers:
                     a = arrays[i]
                     return a
             a = np.empty(shape, dtype)
-            if len(arrays) < self.keep:
-                arrays.append(a)
+            if len(arrays) >= self.keep:
+                arrays.pop(0)  # held by someone (none is free): theirs alone from now on
+            arrays.append(a)
             return a
 
     def stack(self, arrays: list[np.ndarray]) -> np.ndarray:

@@ -578,61 +578,82 @@ def test_a_batch_array_is_handed_out_again_only_once_nothing_refers_to_it():
 
     from dpr_data.loaders.stream import BatchBuffers
 
-    pool = BatchBuffers(keep=2)  # two kept of each shape and dtype
+    pool = BatchBuffers(keep=2, shapes=3)  # two kept of each shape and dtype, for the last three shapes
+    key = ((4, 3), np.dtype(np.float32).str)
     a = pool.empty((4, 3), np.float32)
     t = torch.from_numpy(a)
     row = t[1]  # a view of the tensor
     del a, t
     b = pool.empty((4, 3), np.float32)
     assert not np.shares_memory(b, row.numpy())  # held through a view of a tensor on it: not handed out
-    ptr = b.__array_interface__["data"][0]
+    assert [x is b for x in pool._arrays[key]] == [False, True]
     del b
-    assert pool.empty((4, 3), np.float32).__array_interface__["data"][0] == ptr  # dropped: the same memory again
-    del row
-    assert pool.empty((4, 3), np.uint8).dtype == np.uint8 and pool.empty((2, 3), np.float32).shape == (2, 3)
-    held = [pool.empty((8,), np.int64) for _ in range(5)]  # more than `keep` at once: fresh ones past the pool's
-    assert len({h.__array_interface__["data"][0] for h in held}) == 5
-    copy = pickle.loads(pickle.dumps(pool))  # a worker's copy: the same keep, none of this process's arrays
-    assert copy.keep == 2 and not copy._arrays
-    # threads that each hold what they took never share an array
+    again = pool.empty((4, 3), np.float32)  # dropped: the pool's own array again, not a new one
+    assert len(pool._arrays[key]) == 2 and again is pool._arrays[key][1]
+    del again
+    # all of a shape's held: the newest takes the oldest's place, which stays its holder's (unchanged)
+    row[:] = 7
+    c, d = pool.empty((4, 3), np.float32), pool.empty((4, 3), np.float32)
+    assert len(pool._arrays[key]) == 2 and pool._arrays[key][1] is d and (row.numpy() == 7).all()
+    assert not np.shares_memory(c, row.numpy()) and not np.shares_memory(d, row.numpy())
+    del row, c, d
+    for shape in ((1,), (2,), (3,)):  # three newer shapes: the oldest (4, 3) is let go
+        pool.empty(shape, np.uint8)
+    assert key not in pool._arrays and len(pool._arrays) == 3
+    copy = pickle.loads(pickle.dumps(pool))  # a worker's copy: the same limits, none of this process's arrays
+    assert (copy.keep, copy.shapes) == (2, 3) and not copy._arrays
+    # threads that each hold what they took never share an array: each keeps the value it wrote
     got, lock = [], threading.Lock()
 
-    def take():
+    def take(n):
         for _ in range(200):
             x = pool.empty((16,), np.float32)
-            x[:] = threading.get_ident() % 1000
+            x[:] = n
             with lock:
-                got.append(x)
+                got.append((n, x))
 
-    threads = [threading.Thread(target=take) for _ in range(4)]
+    threads = [threading.Thread(target=take, args=(n,)) for n in range(4)]
     [th.start() for th in threads]
     [th.join() for th in threads]
-    assert len({x.__array_interface__["data"][0] for x in got}) == len(got) == 800
+    assert len({x.__array_interface__["data"][0] for _, x in got}) == len(got) == 800
+    assert all((x == n).all() for n, x in got)
 
 
-def test_batches_kept_by_the_caller_keep_their_values_while_the_loader_goes_on(shards):
+@pytest.mark.parametrize("workers", [0, 1])
+def test_batches_kept_by_the_caller_keep_their_values_while_the_loader_goes_on(shards, workers):
     """The loader reuses a batch's arrays only once the caller lets go: batches kept in a list are each their own,
-    as a loader that allocates every batch anew makes them."""
+    as a loader that allocates every batch anew makes them (in this process, or sent from a worker process)."""
     from dpr_data.loaders import pretrain as P
 
     kw = dict(batch_size=3, resolution=40, seed=1, shuffle=False)
     for normalize in (True, False):
-        kept = list(pretrain_loader(shards, "train", normalize=normalize, **kw))
+        kept = list(pretrain_loader(shards, "train", normalize=normalize, num_workers=workers, **kw))
         fresh = P.PretrainTransform(40, normalize=normalize)
-        fresh.batches = None  # np.stack / np.empty for every batch
-        plain = list(P.ShardLoader(shards, "train", fresh, lambda s, f=fresh: P.collate(s, normalize, None),
+        plain = list(P.ShardLoader(shards, "train", fresh, lambda s: P.collate(s, normalize, None),
                                    batch_size=3, seed=1, shuffle=False, kind="scannet"))
         assert len(kept) == len(plain) >= 3
         for a, b in zip(kept, plain):
             assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a if k != "key")
         for a, b in zip(kept, kept[1:]):  # no two kept batches on the same memory
             assert not np.shares_memory(a["view1"].numpy(), b["view1"].numpy())
-        # a loop that drops each batch gets its arrays back: two batches' views serve every batch (the loop variable
-        # holds one batch while the next is made; the last batch may be shorter)
-        seen: dict[tuple, set[int]] = {}
-        for n, b in enumerate(pretrain_loader(shards, "train", normalize=normalize, **kw)):
-            seen.setdefault(tuple(b["view1"].shape), set()).update(b[k].data_ptr() for k in ("view1", "view2"))
-        assert n >= 4 and all(len(ptrs) <= 4 for ptrs in seen.values()), seen
+        if workers:
+            continue
+        # a loop that drops each batch gets the pool's arrays back: four (view1 and view2 of the batch the loop
+        # variable holds, and of the next) serve every batch
+        import weakref
+
+        loader = pretrain_loader(shards, "train", normalize=normalize, **kw)
+        pool = loader.transform.batches
+        n, first = 0, None
+        for b in loader:
+            views = pool._arrays[(tuple(b["view1"].shape), np.dtype(b["view1"].numpy().dtype).str)]
+            for k in ("view1", "view2"):
+                assert any(np.shares_memory(b[k].numpy(), v) for v in views), (n, k)
+            if n == 1:  # batches 0 and 1 made the four (weak references: they leave the arrays free)
+                first = [weakref.ref(v) for v in views]
+            n += 1
+        assert n >= 5 and len(first) == 4  # more batches than arrays, all of them served by the same four
+        assert len(views) == 4 and all(w() is v for w, v in zip(first, views))
 
 
 def test_color_hsv_draws_the_same_views_and_says_so_in_its_parameters(shards):

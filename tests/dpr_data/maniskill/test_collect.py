@@ -255,16 +255,15 @@ def test_missing_assets_and_unknown_task_are_one_line(tmp_path):
         capture_output=True, text=True, env=env).stderr
 
 
-def test_a_worker_that_cannot_start_is_one_line(tmp_path, capsys):
+def test_a_worker_that_cannot_start_is_one_line(tmp_path):
     """An option only the simulator can refuse (here a control mode the Panda lacks) fails inside the env
-    worker; its message reaches the user as one line, not as a broken process pool."""
-    from dpr_data.cli import main
-
-    rc = main(["collect-demos", "--task", "PickCube-v1", "--num-trajectories", "1", "--control-mode", "pd_bogus",
-               "--out", str(tmp_path / "o"), "--no-progress"])
-    err = capsys.readouterr().err
-    assert rc == 1 and "Traceback" not in err and "BrokenProcessPool" not in err, err
-    line = err.strip().splitlines()[-1]
+    worker; its message reaches the user as one line, not as a broken process pool (a process of its own: the
+    workers' stderr is the command's)."""
+    r = subprocess.run([sys.executable, "-m", "dpr_data.cli", "collect-demos", "--task", "PickCube-v1",
+                        "--num-trajectories", "1", "--control-mode", "pd_bogus", "--out", str(tmp_path / "o"),
+                        "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and "Traceback" not in r.stderr and "BrokenProcessPool" not in r.stderr, r.stderr
+    line = r.stderr.strip().splitlines()[-1]
     assert line.startswith("dpr-data: error: PickCube-v1: ") and "pd_bogus" in line, line
 
 
