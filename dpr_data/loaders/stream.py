@@ -87,14 +87,16 @@ class BatchBuffers:
     same few arrays back, rather than a fresh allocation per batch (at 224 px a batch of float32 views is 77 MB,
     whose pages the kernel maps and zeroes anew each time; one core made 0.73x of the decode floor so, 0.83x
     with these). An array is reused only while this pool holds its one reference: a batch the caller still holds,
-    any view of it or tensor on it (torch.from_numpy keeps a reference) keeps its array out of use. A loader's
-    worker process copies a batch into shared memory as it sends it, which lets go of the array at once.
+    any view of it or tensor on it (torch.from_numpy keeps a reference) keeps its array out of use. In a loader's
+    worker process the batch is copied into shared memory as its queue sends it, which lets go of the array.
 
     What it holds: `keep` arrays of each shape and dtype (4: view1 and view2 of the batch the caller holds and of
-    the next), for the `shapes` shapes asked for last (a resolution switch leaves the old ones behind). Where all
-    of a shape's are held, a new one takes the place of the oldest, which is then the holder's alone: a batch kept
-    for good does not keep its arrays out of the pool's turn. A copy (pickle) starts empty; a forked worker's
-    arrays are the parent's, copy-on-write, as harmless as any."""
+    the next; 0: none, every array new) for each of the `shapes` shapes asked for last, so at most keep x shapes
+    arrays. A batch has five shapes: after a switch from 112 to 224 px the 112 px views stay until newer shapes
+    displace them (four arrays, 38.5 MB of float32 views at 64 a batch). Where all of a shape's are held, a new
+    one takes the place of the oldest, which is then the holder's alone: a batch kept for good does not keep its
+    arrays out of the pool's turn. A copy (pickle) starts empty; a forked worker's arrays are the parent's,
+    copy-on-write, as harmless as any."""
 
     def __init__(self, keep: int = 4, shapes: int = 8):
         self.keep, self.shapes = keep, shapes
@@ -121,9 +123,10 @@ class BatchBuffers:
                     a = arrays[i]
                     return a
             a = np.empty(shape, dtype)
-            if len(arrays) >= self.keep:
-                arrays.pop(0)  # held by someone (none is free): theirs alone from now on
-            arrays.append(a)
+            if self.keep:
+                if len(arrays) >= self.keep:
+                    arrays.pop(0)  # held by someone (none is free): theirs alone from now on
+                arrays.append(a)
             return a
 
     def stack(self, arrays: list[np.ndarray]) -> np.ndarray:

@@ -575,6 +575,7 @@ def test_the_loaders_normalised_batch_is_each_views_own_normalisation(shards):
 def test_a_batch_array_is_handed_out_again_only_once_nothing_refers_to_it():
     import pickle
     import threading
+    import weakref
 
     from dpr_data.loaders.stream import BatchBuffers
 
@@ -587,16 +588,18 @@ def test_a_batch_array_is_handed_out_again_only_once_nothing_refers_to_it():
     b = pool.empty((4, 3), np.float32)
     assert not np.shares_memory(b, row.numpy())  # held through a view of a tensor on it: not handed out
     assert [x is b for x in pool._arrays[key]] == [False, True]
+    wb = weakref.ref(b)  # (a weak reference leaves it free)
     del b
-    again = pool.empty((4, 3), np.float32)  # dropped: the pool's own array again, not a new one
-    assert len(pool._arrays[key]) == 2 and again is pool._arrays[key][1]
+    again = pool.empty((4, 3), np.float32)  # dropped: the same array again, not a new one
+    assert again is wb() and len(pool._arrays[key]) == 2
     del again
     # all of a shape's held: the newest takes the oldest's place, which stays its holder's (unchanged)
     row[:] = 7
     c, d = pool.empty((4, 3), np.float32), pool.empty((4, 3), np.float32)
-    assert len(pool._arrays[key]) == 2 and pool._arrays[key][1] is d and (row.numpy() == 7).all()
-    assert not np.shares_memory(c, row.numpy()) and not np.shares_memory(d, row.numpy())
+    assert c is wb() and not np.shares_memory(d, row.numpy()) and not np.shares_memory(c, row.numpy())
+    assert [x is y for x, y in zip(pool._arrays[key], (c, d))] == [True, True] and (row.numpy() == 7).all()
     del row, c, d
+    assert BatchBuffers(keep=0).empty((2,), np.uint8).shape == (2,)  # keep=0: every array new, none kept
     for shape in ((1,), (2,), (3,)):  # three newer shapes: the oldest (4, 3) is let go
         pool.empty(shape, np.uint8)
     assert key not in pool._arrays and len(pool._arrays) == 3
