@@ -124,7 +124,6 @@ def pytest_collection_modifyitems(config, items):
         item.add_marker(pytest.mark.xdist_group(group))
 
 
-
 def free_port() -> str:
     """A TCP port nobody listens on now, for a test's torch.distributed rendezvous."""
     import socket

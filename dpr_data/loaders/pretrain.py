@@ -505,18 +505,20 @@ class PretrainTransform:
                 **{f"{k}2": v for k, v in v2.items()}}
 
 
+_EVERY_ARRAY_NEW = BatchBuffers(keep=0)
+
+
 def collate(samples: list[dict], normalize: bool = False, buffers: BatchBuffers | None = None) -> dict:
     """Stack a batch. normalize: the uint8 views become float32, ImageNet-normalised, written once into the batch
     (a lookup table per colour plane) rather than made per sample and copied again: at 224 px the float32 views are
     1.2 MB a sample, and memory traffic, not arithmetic, is what normalising costs. `buffers`: the batch's arrays
     come from (and return to) this pool."""
     views = ("view1", "view2") if normalize else ()
-    stack = buffers.stack if buffers is not None else np.stack
-    out = {k: torch.from_numpy(stack([s[k] for s in samples])) for k in samples[0]
+    pool = buffers if buffers is not None else _EVERY_ARRAY_NEW
+    out = {k: torch.from_numpy(pool.stack([s[k] for s in samples])) for k in samples[0]
            if k not in ("key", "jpeg", *views)}
     for k in views:
-        shape = (len(samples), *samples[0][k].shape)
-        x = buffers.empty(shape, np.float32) if buffers is not None else np.empty(shape, np.float32)
+        x = pool.empty((len(samples), *samples[0][k].shape), np.float32)
         for i, s in enumerate(samples):
             for ch in range(x.shape[1]):
                 cv2.LUT(s[k][ch], _NORMALISED[ch], dst=x[i, ch])

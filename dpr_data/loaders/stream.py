@@ -78,8 +78,16 @@ def reuse_freed_memory(threshold: int = 1 << 30) -> bool:
     return True
 
 
-_POOL_LOCK = threading.Lock()  # every BatchBuffers' (new in a forked child: one held at the fork stays held there)
-os.register_at_fork(after_in_child=lambda: globals().update(_POOL_LOCK=threading.Lock()))
+_POOL_LOCK = threading.Lock()  # every BatchBuffers'
+
+
+def _new_pool_lock() -> None:
+    """In a forked child: a lock another thread held at the fork would stay held there."""
+    global _POOL_LOCK
+    _POOL_LOCK = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_new_pool_lock)
 
 
 class BatchBuffers:
@@ -106,7 +114,7 @@ class BatchBuffers:
         return {"keep": self.keep, "shapes": self.shapes}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["keep"], state.get("shapes", 8))
+        self.__init__(**state)
 
     def empty(self, shape: tuple[int, ...], dtype) -> np.ndarray:
         """An uninitialised array of `shape` and `dtype` that nobody else holds."""
